@@ -1,0 +1,1 @@
+"""posekit_cli: the ``posekit`` command. Argument parsing and exit codes only."""

@@ -1,0 +1,85 @@
+"""Checks at posekit's boundary: coerce user input to float64 arrays or say what is wrong.
+
+Each checker returns the coerced array (pytransform3d's ``check_matrix`` style) and raises
+:class:`~posekit.errors.InvalidInputError` with a message of the form
+``Expected nose to have shape (..., 3), got (4, 2).``; for a batch it names the first
+offending index.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from posekit.errors import InvalidInputError
+
+__all__ = [
+    "as_float_array",
+    "check_finite",
+    "check_positive",
+    "check_trailing_shape",
+    "first_index",
+    "where_text",
+]
+
+FloatArray = npt.NDArray[np.float64]
+
+
+def first_index(mask: npt.NDArray[np.bool_]) -> tuple[int, ...]:
+    """Return the index of the first true element of ``mask``."""
+    flat = int(np.flatnonzero(mask)[0])
+    return tuple(int(i) for i in np.unravel_index(flat, mask.shape))
+
+
+def where_text(mask: npt.NDArray[np.bool_]) -> str:
+    """Return `` at index i`` for the first true element of a batch mask, or ``""`` for a scalar."""
+    if mask.ndim == 0:
+        return ""
+    index = first_index(mask)
+    shown: object = index[0] if len(index) == 1 else index
+    return f" at index {shown}"
+
+
+def as_float_array(value: Any, name: str) -> FloatArray:
+    """Convert ``value`` to a float64 array, or raise naming ``name``."""
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(
+            f"Expected {name} to be an array of numbers, got {type(value).__name__}."
+        ) from exc
+    return array
+
+
+def check_trailing_shape(array: FloatArray, name: str, trailing: tuple[int, ...]) -> FloatArray:
+    """Check that ``array`` has shape ``(..., *trailing)``."""
+    n = len(trailing)
+    if array.ndim < n or array.shape[array.ndim - n :] != trailing:
+        wanted = ", ".join(["..."] + [str(t) for t in trailing])
+        raise InvalidInputError(f"Expected {name} to have shape ({wanted}), got {array.shape}.")
+    return array
+
+
+def check_finite(array: FloatArray, name: str, trailing_ndim: int) -> FloatArray:
+    """Check that every element is finite; name the first batch index that is not."""
+    finite = np.isfinite(array)
+    if not finite.all():
+        axes = tuple(range(array.ndim - trailing_ndim, array.ndim))
+        bad = ~finite.all(axis=axes) if axes else ~finite
+        raise InvalidInputError(
+            f"Expected {name} to be finite, got NaN or inf{where_text(np.asarray(bad))}."
+        )
+    return array
+
+
+def check_positive(value: float, name: str) -> float:
+    """Check that a scalar is finite and strictly positive."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"Expected {name} to be a number, got {value!r}.") from exc
+    if not np.isfinite(number) or number <= 0.0:
+        raise InvalidInputError(f"Expected {name} to be a finite number > 0, got {value!r}.")
+    return number
