@@ -1,17 +1,37 @@
-"""posekit: camera pose from fiducial markers, orientation the trigonometry-free way."""
+"""posekit: camera pose from fiducial markers, orientation the trigonometry-free way.
 
+See ``docs/conventions.md`` for every frame, order and unit.
+"""
+
+from posekit.camera import Camera
+from posekit.detect import Detector, detect
+from posekit.detection import Detection
 from posekit.errors import CameraFileError, ImageError, InvalidInputError, PosekitError
+from posekit.families import FAMILIES, Family, get_family
 from posekit.orientation import Orientation, angle_between, mixed_product
+from posekit.pose import PoseSolution, TagPose, estimate_pose
+from posekit.transform import Transform
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "FAMILIES",
+    "Camera",
     "CameraFileError",
+    "Detection",
+    "Detector",
+    "Family",
     "ImageError",
     "InvalidInputError",
     "Orientation",
+    "PoseSolution",
     "PosekitError",
+    "TagPose",
+    "Transform",
     "__version__",
     "angle_between",
+    "detect",
+    "estimate_pose",
+    "get_family",
     "mixed_product",
 ]

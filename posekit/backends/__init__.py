@@ -1,0 +1,1 @@
+"""Detector backends behind :class:`posekit.detection.Backend`: one module per library."""

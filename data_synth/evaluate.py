@@ -1,0 +1,154 @@
+"""Compare detections with ground truth: recall, corner, rotation and range errors."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from data_synth.render import TagTruth
+from posekit.detection import Detection
+from posekit.orientation import angle_between
+
+__all__ = ["Match", "Summary", "match_detections", "summarize"]
+
+
+@dataclass(frozen=True)
+class Match:
+    """One ground-truth tag and what the pipeline made of it."""
+
+    truth: TagTruth
+    detection: Detection | None
+    corner_error: float = float("nan")  # mean distance of the four corners, px
+    corner_errors: tuple[float, ...] = ()
+    rotation_error_deg: float = float("nan")
+    range_error_pct: float = float("nan")
+    flipped: bool = False  # the pose is the other IPPE solution's side of the ambiguity
+    pnp_agreement_deg: float = float("nan")
+    distance: float = float("nan")
+    tilt_deg: float = float("nan")
+
+
+def _tilt_deg(truth: TagTruth) -> float:
+    to_camera = -truth.t / np.linalg.norm(truth.t)
+    return float(np.degrees(np.arccos(np.clip(truth.R[:, 2] @ to_camera, -1.0, 1.0))))
+
+
+def match_detections(
+    detections: Sequence[Detection], truths: Sequence[TagTruth]
+) -> tuple[list[Match], list[Detection]]:
+    """Pair detections with truths by (family, id); return matches and false positives."""
+    by_key = {(t.family, t.id): t for t in truths}
+    used: set[tuple[str, int]] = set()
+    false_positives: list[Detection] = []
+    found: dict[tuple[str, int], Detection] = {}
+    for det in detections:
+        key = (det.family, det.id)
+        if key not in by_key or key in used:
+            false_positives.append(det)
+            continue
+        used.add(key)
+        found[key] = det
+    matches = []
+    for truth in truths:
+        det = found.get((truth.family, truth.id))
+        distance = float(np.linalg.norm(truth.t))
+        tilt = _tilt_deg(truth)
+        if det is None:
+            matches.append(Match(truth, None, distance=distance, tilt_deg=tilt))
+            continue
+        errors = np.linalg.norm(det.corners - truth.corners, axis=1)
+        rotation = range_err = agreement = float("nan")
+        flipped = False
+        if det.pose is not None:
+            rotation = float(np.degrees(angle_between(det.pose.tag2cam.R, truth.R)))
+            range_err = 100.0 * abs(det.pose.distance - distance) / distance
+            agreement = det.pose.pnp_agreement_deg
+            if len(det.pose.solutions) > 1:
+                other = det.pose.solutions[1].tag2cam.R
+                flipped = bool(
+                    angle_between(other, truth.R) < angle_between(det.pose.tag2cam.R, truth.R)
+                )
+        matches.append(
+            Match(
+                truth,
+                det,
+                corner_error=float(errors.mean()),
+                corner_errors=tuple(float(e) for e in errors),
+                rotation_error_deg=rotation,
+                range_error_pct=range_err,
+                flipped=flipped,
+                pnp_agreement_deg=agreement,
+                distance=distance,
+                tilt_deg=tilt,
+            )
+        )
+    return matches, false_positives
+
+
+@dataclass(frozen=True)
+class Summary:
+    """Figures over many matches (medians and 95th percentiles)."""
+
+    tags: int
+    detected: int
+    false_positives: int
+    recall: float
+    corner_median: float
+    corner_p95: float
+    rotation_median: float
+    rotation_p95: float
+    range_median: float
+    range_p95: float
+    flips: int
+    agreement_max: float
+    extra: dict[str, float] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, float]:
+        return {
+            "tags": self.tags,
+            "detected": self.detected,
+            "false_positives": self.false_positives,
+            "recall": self.recall,
+            "corner_median_px": self.corner_median,
+            "corner_p95_px": self.corner_p95,
+            "rotation_median_deg": self.rotation_median,
+            "rotation_p95_deg": self.rotation_p95,
+            "range_median_pct": self.range_median,
+            "range_p95_pct": self.range_p95,
+            "flips": self.flips,
+            "pnp_agreement_max_deg": self.agreement_max,
+            **self.extra,
+        }
+
+
+def _stat(values: list[float], q: float) -> float:
+    finite = [v for v in values if np.isfinite(v)]
+    return float(np.percentile(finite, q)) if finite else float("nan")
+
+
+def summarize(
+    matches: Sequence[Match], false_positives: int = 0, *, min_visible: float = 1.0
+) -> Summary:
+    """Summarise matches of tags at least ``min_visible`` visible (recall counts only those)."""
+    counted = [m for m in matches if m.truth.visible_fraction >= min_visible]
+    found = [m for m in counted if m.detection is not None]
+    corners = [e for m in found for e in m.corner_errors]
+    rotation = [m.rotation_error_deg for m in found]
+    ranges = [m.range_error_pct for m in found]
+    agreement = [m.pnp_agreement_deg for m in found if np.isfinite(m.pnp_agreement_deg)]
+    return Summary(
+        tags=len(counted),
+        detected=len(found),
+        false_positives=false_positives,
+        recall=len(found) / len(counted) if counted else float("nan"),
+        corner_median=_stat(corners, 50),
+        corner_p95=_stat(corners, 95),
+        rotation_median=_stat(rotation, 50),
+        rotation_p95=_stat(rotation, 95),
+        range_median=_stat(ranges, 50),
+        range_p95=_stat(ranges, 95),
+        flips=sum(m.flipped for m in found),
+        agreement_max=max(agreement) if agreement else float("nan"),
+    )

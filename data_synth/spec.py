@@ -1,0 +1,120 @@
+"""Scene specifications: everything a render needs, frozen and serialisable to JSON."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from posekit.camera import Camera
+
+__all__ = ["CameraSpec", "Occluder", "SceneSpec", "TagSpec"]
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """Intrinsics and distortion in OpenCV's conventions (see ``posekit.Camera``)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    dist: tuple[float, ...] = ()
+    model: str = "pinhole"
+
+    def to_camera(self, width: int, height: int) -> Camera:
+        return Camera.from_intrinsics(
+            self.fx,
+            self.fy,
+            self.cx,
+            self.cy,
+            dist=np.array(self.dist, dtype=np.float64),
+            width=width,
+            height=height,
+            model="fisheye" if self.model == "fisheye" else "pinhole",
+        )
+
+
+@dataclass(frozen=True)
+class TagSpec:
+    """One tag: family, id, size (side of its detection square, metres) and its pose.
+
+    ``R`` (row-major 3x3) and ``t`` form ``tag2cam``: tag frame (x right, y up, z out of the
+    printed face) to camera frame (x right, y down, z forward).
+    """
+
+    family: str
+    id: int
+    size: float
+    R: tuple[tuple[float, float, float], ...]
+    t: tuple[float, float, float]
+
+    @property
+    def rotation(self) -> np.ndarray:
+        return np.array(self.R, dtype=np.float64)
+
+    @property
+    def translation(self) -> np.ndarray:
+        return np.array(self.t, dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class Occluder:
+    """A flat-coloured polygon drawn over the tags, in pixel coordinates."""
+
+    polygon: tuple[tuple[float, float], ...]
+    gray: float = 40.0
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """A scene: image size, camera, tags and the imaging effects applied to them."""
+
+    width: int
+    height: int
+    camera: CameraSpec
+    tags: tuple[TagSpec, ...]
+    seed: int = 0
+    background: str = "texture"  # "texture", "flat"
+    background_gray: float = 128.0
+    lighting_gradient: float = 0.0  # peak-to-peak change of gain across the image, 0..1
+    gain: float = 1.0  # overall brightness factor (low light < 1)
+    blur_sigma: float = 0.0
+    noise_sigma: float = 0.0
+    jpeg_quality: int | None = None
+    supersample: int = 4
+    black: float = 20.0
+    white: float = 235.0
+    occluders: tuple[Occluder, ...] = field(default_factory=tuple)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> SceneSpec:
+        camera = CameraSpec(**{**data["camera"], "dist": tuple(data["camera"].get("dist", ()))})
+        tags = tuple(
+            TagSpec(
+                family=t["family"],
+                id=int(t["id"]),
+                size=float(t["size"]),
+                R=tuple(tuple(float(v) for v in row) for row in t["R"]),
+                t=tuple(float(v) for v in t["t"]),  # type: ignore[arg-type]
+            )
+            for t in data["tags"]
+        )
+        occluders = tuple(
+            Occluder(tuple(tuple(p) for p in o["polygon"]), float(o.get("gray", 40.0)))  # type: ignore[arg-type]
+            for o in data.get("occluders", ())
+        )
+        rest = {k: v for k, v in data.items() if k not in ("camera", "tags", "occluders")}
+        return cls(camera=camera, tags=tags, occluders=occluders, **rest)
+
+    @classmethod
+    def from_json(cls, text: str) -> SceneSpec:
+        return cls.from_dict(json.loads(text))
+
+    def camera_model(self) -> Camera:
+        return self.camera.to_camera(self.width, self.height)

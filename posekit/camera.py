@@ -1,0 +1,477 @@
+"""Camera intrinsics, lens distortion and the calibration file formats people have.
+
+Pixel coordinates follow OpenCV: pixel centres on integer coordinates, x right, y down; the
+camera frame is x right, y down, z forward (``docs/conventions.md``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+import yaml
+
+from posekit.errors import CameraFileError, InvalidInputError
+from posekit.validation import FloatArray, as_float_array, check_trailing_shape
+
+__all__ = ["Camera", "DistortionModel"]
+
+DistortionModel = Literal["pinhole", "fisheye"]
+
+_PINHOLE_SIZES = (0, 4, 5, 8, 12, 14)
+
+#: File keys, in the order tried, for each quantity.
+_K_KEYS = ("camera_matrix", "cameraMatrix", "K", "intrinsic_matrix", "mtx")
+_DIST_KEYS = (
+    "distortion_coefficients",
+    "dist_coeffs",
+    "distCoeffs",
+    "distortion_coeffs",
+    "dist",
+    "D",
+)
+_WIDTH_KEYS = ("image_width", "width", "imageWidth")
+_HEIGHT_KEYS = ("image_height", "height", "imageHeight")
+_MODEL_KEYS = ("distortion_model", "model")
+
+#: Distortion model names (ROS, OpenCV scripts, Kalibr) -> posekit's two models.
+_MODEL_NAMES: dict[str, DistortionModel] = {
+    "plumb_bob": "pinhole",
+    "rational_polynomial": "pinhole",
+    "radtan": "pinhole",
+    "pinhole": "pinhole",
+    "opencv": "pinhole",
+    "equidistant": "fisheye",
+    "fisheye": "fisheye",
+    "kannala_brandt": "fisheye",
+}
+
+
+@dataclass(frozen=True, eq=False)
+class Camera:
+    """A calibrated camera: intrinsics ``K``, lens distortion and image size.
+
+    Parameters
+    ----------
+    K : array_like, shape (3, 3)
+        ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` in OpenCV's pixel convention.
+    dist : array_like, shape (n,)
+        ``model="pinhole"``: OpenCV's 0, 4, 5, 8, 12 or 14 coefficients
+        ``(k1, k2, p1, p2[, k3[, k4, k5, k6[, s1, s2, s3, s4[, tx, ty]]]])``.
+        ``model="fisheye"``: OpenCV's 4 fisheye coefficients ``(k1, k2, k3, k4)``.
+    width, height : int or None
+        The calibrated image size. ``None`` accepts any image.
+    model : {"pinhole", "fisheye"}
+
+    Examples
+    --------
+    >>> cam = Camera.from_fov(1280, 720, hfov_deg=90.0)
+    >>> round(cam.fx, 3)
+    640.0
+    """
+
+    K: FloatArray
+    dist: FloatArray = field(default_factory=lambda: np.zeros(0))
+    width: int | None = None
+    height: int | None = None
+    model: DistortionModel = "pinhole"
+
+    def __post_init__(self) -> None:
+        K = check_trailing_shape(as_float_array(self.K, "K"), "K", (3, 3))
+        if K.shape != (3, 3):
+            raise InvalidInputError(f"Expected K to have shape (3, 3), got {K.shape}.")
+        if not np.isfinite(K).all():
+            raise InvalidInputError("Expected K to be finite, got NaN or inf.")
+        if not (K[0, 0] > 0 and K[1, 1] > 0) or abs(np.linalg.det(K)) < 1e-12:
+            raise InvalidInputError(
+                f"Expected K to be invertible with fx, fy > 0, got fx={K[0, 0]:g}, "
+                f"fy={K[1, 1]:g}, det={np.linalg.det(K):g}."
+            )
+        if not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0.0:
+            raise InvalidInputError(
+                f"Expected K's last row to be [0, 0, 1] and K[1, 0] = 0, got {K.tolist()}."
+            )
+        dist = as_float_array(self.dist, "dist").reshape(-1)
+        if not np.isfinite(dist).all():
+            raise InvalidInputError("Expected dist to be finite, got NaN or inf.")
+        if self.model not in ("pinhole", "fisheye"):
+            raise InvalidInputError(
+                f"Expected model to be 'pinhole' or 'fisheye', got {self.model!r}."
+            )
+        if self.model == "pinhole" and dist.size not in _PINHOLE_SIZES:
+            raise InvalidInputError(
+                f"Expected 0, 4, 5, 8, 12 or 14 pinhole distortion coefficients, got {dist.size}."
+            )
+        if self.model == "fisheye":
+            if dist.size == 0:
+                dist = np.zeros(4)
+            if dist.size != 4:
+                raise InvalidInputError(
+                    f"Expected 4 fisheye distortion coefficients, got {dist.size}."
+                )
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if value is not None and (int(value) != value or value <= 0):
+                raise InvalidInputError(f"Expected {name} to be a positive integer, got {value}.")
+        object.__setattr__(self, "K", K.copy())
+        object.__setattr__(self, "dist", dist.copy())
+        object.__setattr__(self, "width", None if self.width is None else int(self.width))
+        object.__setattr__(self, "height", None if self.height is None else int(self.height))
+        self.K.setflags(write=False)
+        self.dist.setflags(write=False)
+
+    # Constructors ---------------------------------------------------------------------------
+
+    @classmethod
+    def from_intrinsics(
+        cls,
+        fx: float,
+        fy: float,
+        cx: float,
+        cy: float,
+        *,
+        dist: npt.ArrayLike = (),
+        width: int | None = None,
+        height: int | None = None,
+        model: DistortionModel = "pinhole",
+    ) -> Camera:
+        """Camera from focal lengths and principal point in pixels."""
+        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
+        return cls(K, np.asarray(dist, dtype=np.float64), width, height, model)
+
+    @classmethod
+    def from_fov(cls, width: int, height: int, hfov_deg: float) -> Camera:
+        """An approximate camera from the image size and the horizontal field of view.
+
+        Square pixels, principal point at the image centre, no distortion. Poses from it are
+        only as good as that guess; calibrate for real work.
+        """
+        if not 0.0 < hfov_deg < 180.0:
+            raise InvalidInputError(f"Expected hfov_deg in (0, 180), got {hfov_deg}.")
+        fx = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
+        return cls.from_intrinsics(
+            fx, fx, (width - 1) / 2.0, (height - 1) / 2.0, width=width, height=height
+        )
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> Camera:
+        """Read a calibration file.
+
+        Formats: OpenCV ``FileStorage`` YAML, XML and JSON (keys ``camera_matrix`` /
+        ``distortion_coefficients``, or ``cameraMatrix`` / ``dist_coeffs`` and similar
+        spellings, with ``image_width`` / ``image_height``); ROS ``camera_info`` YAML
+        (``camera_matrix.data``, ``distortion_coefficients.data``, ``distortion_model``
+        plumb_bob, rational_polynomial or equidistant); plain JSON ``{"fx", "fy", "cx", "cy",
+        "dist", "width", "height"}`` (optionally ``"model": "fisheye"``).
+
+        Raises
+        ------
+        CameraFileError
+            Naming the file, the key and what was expected.
+        """
+        file = Path(path)
+        if not file.is_file():
+            raise CameraFileError(f"{file}: no such camera file.")
+        try:
+            text = file.read_text(encoding="utf-8", errors="replace")
+        except OSError as exc:
+            raise CameraFileError(f"{file}: cannot read camera file: {exc.strerror}.") from exc
+        if text.lstrip().startswith("%YAML") or file.suffix.lower() == ".xml":
+            data = _read_filestorage(file)
+        elif file.suffix.lower() == ".json":
+            try:
+                data = json.loads(text)
+            except json.JSONDecodeError as exc:
+                raise CameraFileError(
+                    f"{file}: not valid JSON (line {exc.lineno}: {exc.msg})."
+                ) from exc
+        else:
+            try:
+                data = yaml.safe_load(text)
+            except yaml.YAMLError as exc:
+                raise CameraFileError(f"{file}: not valid YAML ({exc}).") from exc
+        if not isinstance(data, Mapping):
+            raise CameraFileError(
+                f"{file}: expected a mapping of calibration keys, got {type(data).__name__}."
+            )
+        return _camera_from_mapping(data, file)
+
+    # Properties -----------------------------------------------------------------------------
+
+    @property
+    def fx(self) -> float:
+        return float(self.K[0, 0])
+
+    @property
+    def fy(self) -> float:
+        return float(self.K[1, 1])
+
+    @property
+    def cx(self) -> float:
+        return float(self.K[0, 2])
+
+    @property
+    def cy(self) -> float:
+        return float(self.K[1, 2])
+
+    @property
+    def size(self) -> tuple[int, int] | None:
+        """``(width, height)`` or ``None`` when not calibrated for a size."""
+        if self.width is None or self.height is None:
+            return None
+        return (self.width, self.height)
+
+    @property
+    def has_distortion(self) -> bool:
+        return bool(np.any(self.dist != 0.0))
+
+    # Operations -----------------------------------------------------------------------------
+
+    def scaled(self, width: int, height: int) -> Camera:
+        """The same camera for images resized to ``width`` x ``height``.
+
+        Pixel centres stay on integer coordinates: ``c' = (c + 0.5) s - 0.5``.
+        """
+        if self.size is None:
+            raise InvalidInputError(
+                "Expected a camera with a calibrated image size to scale, got none."
+            )
+        sx = width / self.size[0]
+        sy = height / self.size[1]
+        K = self.K.copy()
+        K[0, :2] *= sx
+        K[1, 1] *= sy
+        K[0, 2] = (self.cx + 0.5) * sx - 0.5
+        K[1, 2] = (self.cy + 0.5) * sy - 0.5
+        return Camera(K, self.dist, width, height, self.model)
+
+    def check_image_size(self, width: int, height: int, name: str = "image") -> None:
+        """Raise unless an image of this size matches the calibrated size."""
+        if self.size is not None and (width, height) != self.size:
+            raise InvalidInputError(
+                f"Expected {name} to be {self.size[0]}x{self.size[1]} as calibrated, got "
+                f"{width}x{height}; use camera.scaled({width}, {height}) if it was resized."
+            )
+
+    def undistort_points(self, pixels: npt.ArrayLike) -> FloatArray:
+        """Distorted pixel coordinates ``(..., 2)`` to ideal (undistorted) pixel coordinates.
+
+        The ideal image is the pinhole projection with the same ``K``.
+        """
+        pts = check_trailing_shape(as_float_array(pixels, "pixels"), "pixels", (2,))
+        flat = pts.reshape(-1, 1, 2)
+        if not self.has_distortion:
+            return np.array(pts, dtype=np.float64)
+        if self.model == "fisheye":
+            out = cv2.fisheye.undistortPoints(flat, self.K, self.dist, P=self.K)
+        else:
+            criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+            undistort: Any = getattr(cv2, "undistortPointsIter")  # noqa: B009 (not in the stubs)
+            out = undistort(flat, self.K, self.dist, None, self.K, criteria)
+        result: FloatArray = np.asarray(out, dtype=np.float64).reshape(pts.shape)
+        return result
+
+    def project(self, points_cam: npt.ArrayLike) -> FloatArray:
+        """Camera-frame points ``(..., 3)`` to distorted pixel coordinates ``(..., 2)``."""
+        pts = check_trailing_shape(as_float_array(points_cam, "points"), "points", (3,))
+        flat = np.ascontiguousarray(pts.reshape(-1, 1, 3))
+        zero = np.zeros(3)
+        if self.model == "fisheye":
+            out, _ = cv2.fisheye.projectPoints(flat, zero, zero, self.K, self.dist)
+        else:
+            out, _ = cv2.projectPoints(flat, zero, zero, self.K, self.dist)
+        result: FloatArray = np.asarray(out, dtype=np.float64).reshape(pts.shape[:-1] + (2,))
+        return result
+
+    def project_ideal(self, ideal: npt.ArrayLike) -> FloatArray:
+        """Ideal (undistorted) pixel coordinates ``(..., 2)`` to distorted ones."""
+        pts = check_trailing_shape(as_float_array(ideal, "ideal"), "ideal", (2,))
+        if not self.has_distortion:
+            return np.array(pts, dtype=np.float64)
+        rays = np.concatenate([pts, np.ones(pts.shape[:-1] + (1,))], -1) @ np.linalg.inv(self.K).T
+        return self.project(rays)
+
+    def to_file(self, path: str | Path) -> None:
+        """Write an OpenCV ``FileStorage`` file (YAML, XML or JSON by the suffix)."""
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+        try:
+            if self.width is not None and self.height is not None:
+                fs.write("image_width", self.width)
+                fs.write("image_height", self.height)
+            fs.write("camera_matrix", self.K)
+            fs.write("distortion_coefficients", self.dist.reshape(1, -1))
+            fs.write("distortion_model", "fisheye" if self.model == "fisheye" else "plumb_bob")
+        finally:
+            fs.release()
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain-JSON form (readable back with :meth:`from_file`)."""
+        return {
+            "fx": self.fx,
+            "fy": self.fy,
+            "cx": self.cx,
+            "cy": self.cy,
+            "skew": float(self.K[0, 1]),
+            "dist": self.dist.tolist(),
+            "width": self.width,
+            "height": self.height,
+            "model": self.model,
+        }
+
+    def __repr__(self) -> str:
+        size = "any size" if self.size is None else f"{self.size[0]}x{self.size[1]}"
+        return (
+            f"Camera(fx={self.fx:.3f}, fy={self.fy:.3f}, cx={self.cx:.3f}, cy={self.cy:.3f}, "
+            f"{self.model}, {self.dist.size} coefficients, {size})"
+        )
+
+
+def _read_filestorage(file: Path) -> dict[str, Any]:
+    """Read the top-level nodes of an OpenCV FileStorage file into plain Python values."""
+    try:
+        fs = cv2.FileStorage(str(file), cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_FORMAT_AUTO)
+    except cv2.error as exc:
+        raise CameraFileError(f"{file}: not a readable OpenCV FileStorage file ({exc}).") from exc
+    try:
+        if not fs.isOpened():
+            raise CameraFileError(f"{file}: not a readable OpenCV FileStorage file.")
+        root = fs.root()
+        data: dict[str, Any] = {}
+        for key in root.keys():  # noqa: SIM118 (a FileNode is not iterable)
+            node = root.getNode(key)
+            if node.isMap() and node.mat() is not None:
+                data[key] = node.mat()
+            elif node.isSeq():
+                data[key] = [node.at(i).real() for i in range(node.size())]
+            elif node.isString():
+                data[key] = node.string()
+            elif node.isInt() or node.isReal():
+                data[key] = node.real()
+            else:
+                mat = node.mat()
+                data[key] = mat if mat is not None else None
+        return data
+    finally:
+        fs.release()
+
+
+def _first_key(data: Mapping[str, Any], keys: tuple[str, ...]) -> tuple[str, Any] | None:
+    for key in keys:
+        if key in data:
+            return key, data[key]
+    return None
+
+
+def _matrix_value(value: Any, file: Path, key: str) -> FloatArray:
+    """An array from a plain list, an OpenCV-JSON/ROS ``{rows, cols, data}`` map or an array."""
+    if isinstance(value, Mapping):
+        if "data" not in value:
+            raise CameraFileError(f"{file}: key '{key}': expected a 'data' list, got none.")
+        rows, cols = value.get("rows"), value.get("cols")
+        raw = value["data"]
+    else:
+        rows = cols = None
+        raw = value
+    try:
+        array = np.asarray(raw, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise CameraFileError(f"{file}: key '{key}': expected numbers, got {raw!r}.") from exc
+    if rows is not None and cols is not None:
+        try:
+            array = array.reshape(int(rows), int(cols))
+        except (TypeError, ValueError) as exc:
+            raise CameraFileError(
+                f"{file}: key '{key}': expected rows x cols = {rows} x {cols} numbers, "
+                f"got {array.size}."
+            ) from exc
+    if not np.isfinite(array).all():
+        raise CameraFileError(f"{file}: key '{key}': expected finite numbers, got NaN or inf.")
+    return array
+
+
+def _camera_from_mapping(data: Mapping[str, Any], file: Path) -> Camera:
+    model_entry = _first_key(data, _MODEL_KEYS)
+    model: DistortionModel = "pinhole"
+    if model_entry is not None and model_entry[1] not in (None, ""):
+        name = str(model_entry[1]).lower()
+        if name not in _MODEL_NAMES:
+            raise CameraFileError(
+                f"{file}: key '{model_entry[0]}': expected one of "
+                f"{', '.join(sorted(_MODEL_NAMES))}, got {model_entry[1]!r}."
+            )
+        model = _MODEL_NAMES[name]
+
+    if "fx" in data:
+        missing = [k for k in ("fx", "fy", "cx", "cy") if k not in data]
+        if missing:
+            raise CameraFileError(f"{file}: key '{missing[0]}': expected a number, got none.")
+        values = {}
+        for key in ("fx", "fy", "cx", "cy"):
+            try:
+                values[key] = float(data[key])
+            except (TypeError, ValueError) as exc:
+                raise CameraFileError(
+                    f"{file}: key '{key}': expected a number, got {data[key]!r}."
+                ) from exc
+        K = np.array(
+            [
+                [values["fx"], float(data.get("skew", 0.0)), values["cx"]],
+                [0.0, values["fy"], values["cy"]],
+                [0.0, 0.0, 1.0],
+            ]
+        )
+    else:
+        entry = _first_key(data, _K_KEYS)
+        if entry is None:
+            raise CameraFileError(
+                f"{file}: key 'camera_matrix': expected a 3x3 camera matrix (or fx, fy, cx, cy), "
+                f"got none; keys found: {', '.join(map(str, data)) or 'none'}."
+            )
+        K = _matrix_value(entry[1], file, entry[0])
+        if K.size == 9:
+            K = K.reshape(3, 3)
+        if K.shape != (3, 3):
+            raise CameraFileError(
+                f"{file}: key '{entry[0]}': expected a 3x3 matrix, got shape {K.shape}."
+            )
+
+    dist_entry = _first_key(data, _DIST_KEYS)
+    dist = np.zeros(0)
+    if dist_entry is not None and dist_entry[1] is not None:
+        dist = _matrix_value(dist_entry[1], file, dist_entry[0]).reshape(-1)
+        allowed = (4,) if model == "fisheye" else _PINHOLE_SIZES
+        if dist.size not in allowed:
+            wanted = "4" if model == "fisheye" else "0, 4, 5, 8, 12 or 14"
+            raise CameraFileError(
+                f"{file}: key '{dist_entry[0]}': expected {wanted} coefficients for the "
+                f"{model} model, got {dist.size}."
+            )
+
+    size: list[int | None] = []
+    for keys in (_WIDTH_KEYS, _HEIGHT_KEYS):
+        entry = _first_key(data, keys)
+        if entry is None or entry[1] is None:
+            size.append(None)
+            continue
+        try:
+            number = float(entry[1])
+        except (TypeError, ValueError) as exc:
+            raise CameraFileError(
+                f"{file}: key '{entry[0]}': expected a positive integer, got {entry[1]!r}."
+            ) from exc
+        if number != int(number) or number <= 0:
+            raise CameraFileError(
+                f"{file}: key '{entry[0]}': expected a positive integer, got {entry[1]!r}."
+            )
+        size.append(int(number))
+    try:
+        return Camera(K, dist, size[0], size[1], model)
+    except InvalidInputError as exc:
+        raise CameraFileError(f"{file}: {exc}") from exc

@@ -1,0 +1,196 @@
+"""The public ``detect()``: find markers, refine their corners, estimate their poses."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from posekit.backends.apriltag import AprilTagBackend
+from posekit.backends.aruco import ArucoBackend
+from posekit.camera import Camera
+from posekit.detection import Backend, Detection
+from posekit.errors import InvalidInputError
+from posekit.families import get_family
+from posekit.image import to_gray
+from posekit.pose import estimate_pose
+from posekit.refine import refine_quads
+from posekit.validation import check_positive
+
+__all__ = ["BACKENDS", "Detector", "TagSizes", "detect"]
+
+#: Backend name -> factory(families, **options). A table, not an if-chain.
+BACKENDS: dict[str, Callable[..., Backend]] = {
+    "apriltag": AprilTagBackend,
+    "aruco": ArucoBackend,
+}
+
+#: Tag sizes by id, or by (family, id); see ``Detector``.
+TagSizes = Mapping[Any, float]
+
+
+class Detector:
+    """A reusable marker detector: backend, corner refinement and pose in one object.
+
+    Creating the backend costs milliseconds (AprilTag builds its decoding tables), so make one
+    ``Detector`` and call :meth:`detect` per image. One detector may be used from several
+    threads at once; calls into the C libraries are serialised per detector.
+
+    Parameters
+    ----------
+    families : sequence of str
+        Family names (``docs/conventions.md``); several are searched in one call.
+    backend : {"apriltag", "aruco"}
+    camera : Camera, optional
+        With ``tag_size`` (or ``tag_sizes``), each detection gets a ``pose``. Images must have
+        the camera's calibrated size.
+    tag_size : float, optional
+        Side of the detection square in metres, for ids without an entry in ``tag_sizes``.
+    tag_sizes : mapping, optional
+        Size per id (``{3: 0.08}``) or per ``(family, id)``.
+    refine : bool
+        Fit the four sides of each tag for sub-pixel corners (default True). A tag whose fit
+        fails keeps the backend's corners (``Detection.refined`` is False).
+    **options
+        Backend tuning with the libraries' defaults: apriltag ``decimate=2.0, blur=0.0,
+        refine_edges=True, threads=1, max_hamming=1``; aruco ``corner_refinement="subpix",
+        parameters={...}`` (``cv2.aruco.DetectorParameters`` attributes).
+    """
+
+    def __init__(
+        self,
+        families: Sequence[str] = ("tag36h11",),
+        *,
+        backend: str = "apriltag",
+        camera: Camera | None = None,
+        tag_size: float | None = None,
+        tag_sizes: TagSizes | None = None,
+        refine: bool = True,
+        **options: Any,
+    ) -> None:
+        if isinstance(families, str):
+            families = (families,)
+        if not families:
+            raise InvalidInputError("Expected at least one family, got none.")
+        if backend not in BACKENDS:
+            raise InvalidInputError(
+                f"Expected backend to be one of {', '.join(BACKENDS)}, got {backend!r}."
+            )
+        if camera is not None and not isinstance(camera, Camera):
+            raise InvalidInputError(
+                f"Expected camera to be a posekit.Camera, got {type(camera).__name__}."
+            )
+        self.families = tuple(get_family(f).name for f in families)
+        self._cells = {f: get_family(f).width_at_border for f in self.families}
+        self.backend_name = backend
+        self.camera = camera
+        self.tag_size = None if tag_size is None else check_positive(tag_size, "tag_size")
+        self.tag_sizes: dict[Any, float] = {}
+        for key, value in (tag_sizes or {}).items():
+            self.tag_sizes[key] = check_positive(value, f"tag_sizes[{key!r}]")
+        self.refine = bool(refine)
+        try:
+            self._backend = BACKENDS[backend](self.families, **options)
+        except TypeError as exc:
+            raise InvalidInputError(f"Unknown option for the {backend} backend: {exc}") from exc
+        self._lock = threading.Lock()
+
+    def size_for(self, family: str, marker_id: int) -> float | None:
+        """The tag size for one marker, or None when none was given."""
+        for key in ((family, marker_id), marker_id):
+            if key in self.tag_sizes:
+                return self.tag_sizes[key]
+        return self.tag_size
+
+    def detect(self, image: Any) -> list[Detection]:
+        """Detect markers in one image (a path or an array: gray, BGR or BGRA, uint8/uint16).
+
+        Returns detections sorted by family and id, with refined corners and, when a camera
+        and a size are known, a pose.
+        """
+        gray = to_gray(image)
+        if self.camera is not None:
+            self.camera.check_image_size(gray.shape[1], gray.shape[0])
+        detections = self._backend.detect(gray)
+        if self.refine and detections:
+            fits = refine_quads(
+                gray,
+                np.array([d.corners for d in detections]),
+                [self._cells[d.family] for d in detections],
+                self.camera,
+            )
+            detections = [
+                d.with_corners(fit.corners, refined=True) if fit.ok else d
+                for d, fit in zip(detections, fits, strict=True)
+            ]
+        out: list[Detection] = []
+        for det in detections:
+            size = self.size_for(det.family, det.id)
+            if self.camera is not None and size is not None:
+                det = det.with_pose(estimate_pose(det, self.camera, size))
+            out.append(det)
+        out.sort(key=lambda d: (d.family, d.id, float(d.center[1]), float(d.center[0])))
+        return out
+
+    def __repr__(self) -> str:
+        return (
+            f"Detector(families={list(self.families)}, backend={self.backend_name!r}, "
+            f"refine={self.refine}, camera={self.camera!r})"
+        )
+
+
+_CACHE: dict[tuple[Any, ...], Detector] = {}
+_CACHE_LOCK = threading.Lock()
+
+
+def detect(
+    image: Any,
+    *,
+    families: Sequence[str] = ("tag36h11",),
+    backend: str = "apriltag",
+    camera: Camera | None = None,
+    tag_size: float | None = None,
+    tag_sizes: TagSizes | None = None,
+    refine: bool = True,
+    **options: Any,
+) -> list[Detection]:
+    """Detect markers in an image; see :class:`Detector` for the parameters.
+
+    Detectors are cached by their parameters, so calling this in a loop does not rebuild the
+    backend each time.
+
+    Examples
+    --------
+    >>> import numpy as np, posekit
+    >>> posekit.detect(np.zeros((48, 64), np.uint8))
+    []
+    """
+    if isinstance(families, str):
+        families = (families,)
+    key = (
+        tuple(families),
+        backend,
+        id(camera),
+        tag_size,
+        tuple(sorted((tag_sizes or {}).items(), key=repr)),
+        refine,
+        tuple(sorted((k, repr(v)) for k, v in options.items())),
+    )
+    with _CACHE_LOCK:
+        detector = _CACHE.get(key)
+        if detector is None or detector.camera is not camera:
+            detector = Detector(
+                families,
+                backend=backend,
+                camera=camera,
+                tag_size=tag_size,
+                tag_sizes=tag_sizes,
+                refine=refine,
+                **options,
+            )
+            if len(_CACHE) > 32:
+                _CACHE.clear()
+            _CACHE[key] = detector
+    return detector.detect(image)

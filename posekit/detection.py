@@ -1,0 +1,96 @@
+"""The detection record every backend returns, and the Protocol backends implement."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+
+from posekit.image import GrayImage
+from posekit.validation import FloatArray
+
+if TYPE_CHECKING:
+    from posekit.pose import TagPose
+
+__all__ = ["Backend", "Detection", "quad_center"]
+
+
+@dataclass(frozen=True, eq=False)
+class Detection:
+    """One marker found in an image, in posekit's conventions (``docs/conventions.md``).
+
+    Attributes
+    ----------
+    family : str
+        posekit's family name, e.g. ``"tag36h11"`` or ``"DICT_4X4_50"``.
+    id : int
+    corners : ndarray, shape (4, 2)
+        Top-left, top-right, bottom-right, bottom-left of the tag as printed upright, in
+        OpenCV's pixel convention (pixel centres on integer coordinates).
+    center : ndarray, shape (2,)
+        Image of the tag centre: the intersection of the diagonals.
+    hamming : int
+        Bits corrected when decoding.
+    decision_margin : float
+        AprilTag's decision margin; for the aruco backend, the share of border and data bits
+        that read correctly, scaled to 0..100 (NaN when unknown).
+    backend : str
+        ``"apriltag"`` or ``"aruco"``.
+    refined : bool
+        Whether posekit's sub-pixel edge refinement moved the corners.
+    pose : TagPose or None
+        Set when a camera and tag size were given.
+    """
+
+    family: str
+    id: int
+    corners: FloatArray
+    center: FloatArray
+    hamming: int
+    decision_margin: float
+    backend: str
+    refined: bool = False
+    pose: TagPose | None = None
+
+    def __post_init__(self) -> None:
+        self.corners.setflags(write=False)
+        self.center.setflags(write=False)
+
+    def with_corners(self, corners: FloatArray, *, refined: bool) -> Detection:
+        """A copy with new corners (and the centre recomputed from them)."""
+        corners = np.array(corners, dtype=np.float64).reshape(4, 2)
+        return replace(self, corners=corners, center=quad_center(corners), refined=refined)
+
+    def with_pose(self, pose: TagPose | None) -> Detection:
+        return replace(self, pose=pose)
+
+    def __repr__(self) -> str:
+        c = self.center
+        pose = "" if self.pose is None else f", distance={self.pose.distance:.3f} m"
+        return (
+            f"Detection({self.family} id={self.id}, center=({c[0]:.2f}, {c[1]:.2f}), "
+            f"hamming={self.hamming}, margin={self.decision_margin:.1f}, {self.backend}{pose})"
+        )
+
+
+def quad_center(corners: FloatArray) -> FloatArray:
+    """Intersection of the diagonals of a quadrilateral ``(4, 2)``: the image of its centre."""
+    p0, p1, p2, p3 = (np.append(c, 1.0) for c in np.asarray(corners, dtype=np.float64))
+    point = np.cross(np.cross(p0, p2), np.cross(p1, p3))
+    if abs(point[2]) < 1e-12:
+        mean: FloatArray = np.asarray(corners, dtype=np.float64).mean(axis=0)
+        return mean
+    center: FloatArray = point[:2] / point[2]
+    return center
+
+
+class Backend(Protocol):
+    """A marker detector. Each backend converts its library's output to posekit's
+    conventions itself, once, and returns :class:`Detection` records without a pose."""
+
+    name: str
+
+    def detect(self, gray: GrayImage) -> list[Detection]:
+        """Detect markers in an 8-bit gray image; safe to call from several threads."""
+        ...

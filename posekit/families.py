@@ -1,0 +1,112 @@
+"""Marker families: one table with each family's layout and how each backend names it.
+
+The table replaces any ``if family == ...`` chain: a backend looks its family up here.
+What ``tag_size`` means per family is written in ``docs/conventions.md``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+
+from posekit.errors import InvalidInputError
+
+__all__ = ["FAMILIES", "Family", "get_family"]
+
+
+@dataclass(frozen=True)
+class Family:
+    """A marker family.
+
+    Attributes
+    ----------
+    name : str
+        posekit's name: the AprilTag name (``tag36h11``) or OpenCV's (``DICT_4X4_50``).
+    apriltag : str or None
+        The AprilTag library's name, if that library decodes the family.
+    opencv : int or None
+        The ``cv2.aruco`` predefined dictionary, if OpenCV decodes the family.
+    width_at_border : int
+        Cells across the square spanned by the detection corners. ``tag_size`` is the side of
+        that square (the black square's side for tag36h11 and ArUco markers).
+    total_width : int
+        Cells across the printed tag including its quiet (white) border.
+    reversed_border : bool
+        AprilTag 3 layouts whose detection square has a white border inside a black one.
+    opencv_turns : int
+        Quarter turns (counter-clockwise as seen) that take OpenCV's marker image to the
+        family's upright image; 2 for OpenCV's AprilTag dictionaries.
+    """
+
+    name: str
+    apriltag: str | None
+    opencv: int | None
+    width_at_border: int
+    total_width: int
+    reversed_border: bool = False
+    opencv_turns: int = 0
+
+    @property
+    def data_bits(self) -> int:
+        """Cells across the data area inside a one-cell border (the marker size in OpenCV)."""
+        return self.width_at_border - 2
+
+    def cell_size(self, tag_size: float) -> float:
+        """Side of one cell in metres for a tag whose detection square is ``tag_size``."""
+        return tag_size / self.width_at_border
+
+
+def _aruco(name: str, bits: int) -> Family:
+    return Family(name, None, int(getattr(cv2.aruco, name)), bits + 2, bits + 4)
+
+
+def _apriltag(name: str, opencv_name: str | None, bits_at_border: int, total: int) -> Family:
+    opencv = None if opencv_name is None else int(getattr(cv2.aruco, opencv_name))
+    reversed_border = total - bits_at_border > 2
+    return Family(name, name, opencv, bits_at_border, total, reversed_border, 2)
+
+
+FAMILIES: dict[str, Family] = {
+    f.name: f
+    for f in (
+        _apriltag("tag36h11", "DICT_APRILTAG_36h11", 8, 10),
+        _apriltag("tag36h10", "DICT_APRILTAG_36h10", 8, 10),
+        _apriltag("tag25h9", "DICT_APRILTAG_25h9", 7, 9),
+        _apriltag("tag16h5", "DICT_APRILTAG_16h5", 6, 8),
+        _apriltag("tagCircle21h7", None, 5, 9),
+        _apriltag("tagCircle49h12", None, 5, 11),
+        _apriltag("tagStandard41h12", None, 5, 9),
+        _apriltag("tagStandard52h13", None, 6, 10),
+        _apriltag("tagCustom48h12", None, 6, 10),
+        *(
+            _aruco(f"DICT_{n}X{n}_{count}", n)
+            for n in (4, 5, 6, 7)
+            for count in (50, 100, 250, 1000)
+        ),
+        _aruco("DICT_ARUCO_ORIGINAL", 5),
+        _aruco("DICT_ARUCO_MIP_36h12", 6),
+    )
+}
+
+#: Other spellings users type, e.g. OpenCV's names of the AprilTag families.
+_ALIASES = {
+    "DICT_APRILTAG_36H11": "tag36h11",
+    "DICT_APRILTAG_36H10": "tag36h10",
+    "DICT_APRILTAG_25H9": "tag25h9",
+    "DICT_APRILTAG_16H5": "tag16h5",
+    "DICT_ARUCO_MIP_36H12": "DICT_ARUCO_MIP_36h12",
+}
+_BY_LOWER = {name.lower(): name for name in FAMILIES} | {
+    alias.lower(): name for alias, name in _ALIASES.items()
+}
+
+
+def get_family(name: str) -> Family:
+    """Look a family up by posekit's name or a common alias (case-insensitive)."""
+    key = _BY_LOWER.get(str(name).lower())
+    if key is None:
+        raise InvalidInputError(
+            f"Expected family to be one of {', '.join(FAMILIES)}, got {name!r}."
+        )
+    return FAMILIES[key]

@@ -1,0 +1,193 @@
+"""Per-tag pose: both IPPE solutions, Levenberg-Marquardt refinement, a,b,d,f,g,h.
+
+The tag frame and the object points are in ``docs/conventions.md``: origin at the tag
+centre, x to the printed right, y to the printed top, z out of the face towards the viewer.
+``SOLVEPNP_IPPE_SQUARE`` needs the object points in exactly posekit's corner order:
+(-s/2, s/2), (s/2, s/2), (s/2, -s/2), (-s/2, -s/2).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from posekit.camera import Camera
+from posekit.detection import Detection
+from posekit.orientation import Orientation, angle_between
+from posekit.transform import Transform
+from posekit.validation import FloatArray, check_positive
+
+__all__ = ["PoseSolution", "TagPose", "estimate_pose", "tag_object_points"]
+
+#: A larger agreement between the a..h orientation and solvePnP's rotation is a bug.
+PNP_AGREEMENT_LIMIT_DEG = 1e-9
+
+
+def tag_object_points(tag_size: float) -> FloatArray:
+    """The detection corners in the tag frame, in posekit's (and IPPE_SQUARE's) order."""
+    h = tag_size / 2.0
+    return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+
+
+@dataclass(frozen=True, eq=False)
+class PoseSolution:
+    """One IPPE solution: ``tag2cam`` and its RMS reprojection error in pixels."""
+
+    tag2cam: Transform
+    reprojection_error: float
+
+
+@dataclass(frozen=True, eq=False)
+class TagPose:
+    """The pose of one tag in the camera frame.
+
+    Attributes
+    ----------
+    tag2cam : Transform
+        The refined best solution: tag coordinates to camera coordinates.
+    tag_size : float
+        Side of the detection square, metres.
+    solutions : tuple of PoseSolution
+        Both ``SOLVEPNP_IPPE_SQUARE`` solutions, best (lowest reprojection error) first,
+        before refinement.
+    reprojection_error : float
+        RMS reprojection error of ``tag2cam`` in pixels, measured in the (distorted) image.
+    ambiguity : float
+        Best solution's error over the other's, in [0, 1]: near 1, the two flip-related poses
+        explain the corners equally well and the rotation may be the wrong one.
+    orientation : Orientation
+        ``Orientation.from_points(nose, side)``: nose = tag2cam applied to (s/2, 0, 0), side =
+        tag2cam applied to (0, s/2, 0), both relative to the tag centre; the tag's a,b,d,f,g,h
+        in the camera frame.
+    pnp_agreement_deg : float
+        Angle between ``orientation`` and ``tag2cam.R`` (chordal formula, exact to 1e-14 deg).
+    """
+
+    tag2cam: Transform
+    tag_size: float
+    solutions: tuple[PoseSolution, ...]
+    reprojection_error: float
+    ambiguity: float
+    orientation: Orientation
+    pnp_agreement_deg: float
+
+    @property
+    def cam2tag(self) -> Transform:
+        return self.tag2cam.inv()
+
+    @property
+    def distance(self) -> float:
+        """Distance from the camera centre to the tag centre, metres."""
+        return float(np.linalg.norm(self.tag2cam.t))
+
+    @property
+    def nose(self) -> FloatArray:
+        """tag2cam applied to (s/2, 0, 0), relative to the tag centre."""
+        result: FloatArray = self.tag2cam.R[:, 0] * (self.tag_size / 2.0)
+        return result
+
+    @property
+    def side(self) -> FloatArray:
+        """tag2cam applied to (0, s/2, 0), relative to the tag centre."""
+        result: FloatArray = self.tag2cam.R[:, 1] * (self.tag_size / 2.0)
+        return result
+
+    @property
+    def camera_orientation(self) -> Orientation:
+        """The camera's orientation in the tag frame: nose along the optical axis (+z),
+        side to the camera's left (-x). Its angles are the camera's heading, elevation and roll
+        relative to the tag."""
+        R = self.cam2tag.R
+        return Orientation.from_points(R[:, 2], -R[:, 0])
+
+    @property
+    def abdfgh(self) -> FloatArray:
+        return self.orientation.abdfgh
+
+    def __repr__(self) -> str:
+        theta, phi, psi = self.orientation.as_angles(degrees=True)
+        return (
+            f"TagPose(distance={self.distance:.4f} m, theta={theta:.3f}, phi={phi:.3f}, "
+            f"psi={psi:.3f} deg, reprojection_error={self.reprojection_error:.4f} px, "
+            f"ambiguity={self.ambiguity:.3f})"
+        )
+
+
+def _rms_error(camera: Camera, tag2cam: Transform, obj: FloatArray, pixels: FloatArray) -> float:
+    projected = camera.project(tag2cam.apply(obj))
+    return float(np.sqrt(((projected - pixels) ** 2).sum(axis=1).mean()))
+
+
+def estimate_pose(detection: Detection, camera: Camera, tag_size: float) -> TagPose:
+    """Estimate a tag's pose from its corners.
+
+    The corners are undistorted with the camera's own model (fisheye included), both
+    ``SOLVEPNP_IPPE_SQUARE`` solutions are computed, and the better one is refined by
+    Levenberg-Marquardt on the reprojection error.
+
+    Parameters
+    ----------
+    detection : Detection
+    camera : Camera
+    tag_size : float
+        Side of the detection square in metres (``docs/conventions.md``, "Tag size").
+
+    Raises
+    ------
+    InvalidInputError
+        If ``tag_size`` is not a finite number > 0.
+    """
+    size = check_positive(tag_size, "tag_size")
+    obj = tag_object_points(size)
+    pixels = np.asarray(detection.corners, dtype=np.float64)
+    ideal = camera.undistort_points(pixels).reshape(4, 1, 2)
+    n, rvecs, tvecs, _errs = cv2.solvePnPGeneric(
+        obj, ideal, camera.K, None, flags=cv2.SOLVEPNP_IPPE_SQUARE
+    )
+    candidates = [Transform.from_rvec_tvec(r, t) for r, t in zip(rvecs[:n], tvecs[:n], strict=True)]
+    solutions = sorted(
+        (PoseSolution(c, _rms_error(camera, c, obj, pixels)) for c in candidates),
+        key=lambda s: s.reprojection_error,
+    )
+    best = solutions[0].tag2cam
+    rvec, tvec = cv2.solvePnPRefineLM(
+        obj,
+        ideal,
+        camera.K,
+        None,
+        best.rvec.reshape(3, 1).copy(),
+        best.t.reshape(3, 1).copy(),
+        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-12),
+    )
+    refined = Transform.from_rvec_tvec(rvec, tvec)
+    error = _rms_error(camera, refined, obj, pixels)
+    if error > solutions[0].reprojection_error:  # LM never makes it worse; keep IPPE's if so
+        refined, error = best, solutions[0].reprojection_error
+    if len(solutions) > 1 and solutions[1].reprojection_error > 0:
+        ambiguity = solutions[0].reprojection_error / solutions[1].reprojection_error
+    else:
+        ambiguity = 0.0 if len(solutions) == 1 else 1.0
+    nose = refined.R[:, 0] * (size / 2.0)
+    side = refined.R[:, 1] * (size / 2.0)
+    orientation = Orientation.from_points(nose, side)
+    agreement = float(np.rad2deg(angle_between(orientation.as_matrix(), refined.R)))
+    if not agreement <= PNP_AGREEMENT_LIMIT_DEG:
+        warnings.warn(
+            f"a,b,d,f,g,h orientation of {detection.family} id {detection.id} disagrees with "
+            f"solvePnP's rotation by {agreement:.3g} deg (limit {PNP_AGREEMENT_LIMIT_DEG:g}): "
+            "this is a posekit bug, please report it",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    return TagPose(
+        tag2cam=refined,
+        tag_size=size,
+        solutions=tuple(solutions),
+        reprojection_error=error,
+        ambiguity=float(ambiguity),
+        orientation=orientation,
+        pnp_agreement_deg=agreement,
+    )

@@ -1,0 +1,92 @@
+"""Rigid transforms named for their frames: ``tag2cam`` maps tag coordinates to camera ones."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from posekit.orientation import Orientation
+from posekit.validation import FloatArray, as_float_array, check_trailing_shape
+
+__all__ = ["Transform"]
+
+
+@dataclass(frozen=True, eq=False)
+class Transform:
+    """``p_B = R @ p_A + t`` for a transform named ``A2B`` (``docs/conventions.md``).
+
+    Attributes
+    ----------
+    R : ndarray, shape (3, 3)
+    t : ndarray, shape (3,)
+    """
+
+    R: FloatArray
+    t: FloatArray
+
+    def __post_init__(self) -> None:
+        R = np.array(self.R, dtype=np.float64).reshape(3, 3)
+        t = np.array(self.t, dtype=np.float64).reshape(3)
+        R.setflags(write=False)
+        t.setflags(write=False)
+        object.__setattr__(self, "R", R)
+        object.__setattr__(self, "t", t)
+
+    @classmethod
+    def from_rvec_tvec(cls, rvec: npt.ArrayLike, tvec: npt.ArrayLike) -> Transform:
+        """From OpenCV's rotation vector and translation (``solvePnP``'s output)."""
+        R, _ = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))
+        return cls(np.asarray(R, dtype=np.float64), np.asarray(tvec, dtype=np.float64).reshape(3))
+
+    @classmethod
+    def from_matrix(cls, matrix: npt.ArrayLike) -> Transform:
+        """From a 4x4 homogeneous matrix."""
+        m = np.asarray(matrix, dtype=np.float64)
+        if m.shape != (4, 4):
+            raise ValueError(f"Expected matrix to have shape (4, 4), got {m.shape}.")
+        return cls(m[:3, :3], m[:3, 3])
+
+    @classmethod
+    def identity(cls) -> Transform:
+        return cls(np.eye(3), np.zeros(3))
+
+    def inv(self) -> Transform:
+        """The inverse: ``tag2cam.inv()`` is ``cam2tag``."""
+        return Transform(self.R.T, -self.R.T @ self.t)
+
+    def __mul__(self, other: Transform) -> Transform:
+        """Composition: ``b2c * a2b`` is ``a2c`` (the right operand applies first)."""
+        if not isinstance(other, Transform):
+            return NotImplemented
+        return Transform(self.R @ other.R, self.R @ other.t + self.t)
+
+    def apply(self, points: npt.ArrayLike) -> FloatArray:
+        """Map points ``(..., 3)`` from the source frame to the target frame."""
+        pts = check_trailing_shape(as_float_array(points, "points"), "points", (3,))
+        result: FloatArray = pts @ self.R.T + self.t
+        return result
+
+    def as_matrix(self) -> FloatArray:
+        """4x4 homogeneous matrix."""
+        m = np.eye(4)
+        m[:3, :3] = self.R
+        m[:3, 3] = self.t
+        return m
+
+    @property
+    def rvec(self) -> FloatArray:
+        """OpenCV rotation vector (axis times angle, radians)."""
+        rvec, _ = cv2.Rodrigues(np.ascontiguousarray(self.R))
+        result: FloatArray = np.asarray(rvec, dtype=np.float64).reshape(3)
+        return result
+
+    @property
+    def quat(self) -> FloatArray:
+        """Quaternion ``(x, y, z, w)``, ``w >= 0``."""
+        return Orientation.from_matrix(self.R).as_quat()
+
+    def __repr__(self) -> str:
+        return f"Transform(rvec={self.rvec.round(6).tolist()}, t={self.t.round(6).tolist()})"
