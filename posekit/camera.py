@@ -269,12 +269,12 @@ class Camera:
         flat = pts.reshape(-1, 1, 2)
         if not self.has_distortion:
             return np.array(pts, dtype=np.float64)
+        # Iterate to convergence: OpenCV's default is a fixed 5 iterations (its docs' note).
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
         if self.model == "fisheye":
-            out = cv2.fisheye.undistortPoints(flat, self.K, self.dist, P=self.K)
+            out = cv2.fisheye.undistortPoints(flat, self.K, self.dist, P=self.K, criteria=criteria)
         else:
-            criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-            undistort: Any = getattr(cv2, "undistortPointsIter")  # noqa: B009 (not in the stubs)
-            out = undistort(flat, self.K, self.dist, None, self.K, criteria)
+            out = cv2.undistortPoints(flat, self.K, self.dist, P=self.K, criteria=criteria)
         result: FloatArray = np.asarray(out, dtype=np.float64).reshape(pts.shape)
         return result
 
@@ -346,17 +346,22 @@ def _read_filestorage(file: Path) -> dict[str, Any]:
         data: dict[str, Any] = {}
         for key in root.keys():  # noqa: SIM118 (a FileNode is not iterable)
             node = root.getNode(key)
-            if node.isMap() and node.mat() is not None:
-                data[key] = node.mat()
-            elif node.isSeq():
-                data[key] = [node.at(i).real() for i in range(node.size())]
-            elif node.isString():
-                data[key] = node.string()
-            elif node.isInt() or node.isReal():
-                data[key] = node.real()
-            else:
-                mat = node.mat()
-                data[key] = mat if mat is not None else None
+            try:
+                if node.isMap():
+                    data[key] = node.mat()
+                elif node.isSeq():
+                    data[key] = [node.at(i).real() for i in range(node.size())]
+                elif node.isString():
+                    data[key] = node.string()
+                elif node.isInt() or node.isReal():
+                    data[key] = node.real()
+                else:
+                    data[key] = None
+            except cv2.error as exc:
+                raise CameraFileError(
+                    f"{file}: key '{key}': expected an OpenCV matrix of numbers, got a node "
+                    f"OpenCV cannot read ({str(exc).strip().splitlines()[-1]})."
+                ) from exc
         return data
     finally:
         fs.release()

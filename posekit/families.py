@@ -7,12 +7,15 @@ What ``tag_size`` means per family is written in ``docs/conventions.md``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import cv2
+import numpy as np
 
-from posekit.errors import InvalidInputError
+from posekit.errors import InvalidInputError, PosekitError
 
-__all__ = ["FAMILIES", "Family", "get_family"]
+__all__ = ["FAMILIES", "Family", "get_family", "opencv_dictionary", "register_dictionary_file"]
 
 
 @dataclass(frozen=True)
@@ -110,3 +113,55 @@ def get_family(name: str) -> Family:
             f"Expected family to be one of {', '.join(FAMILIES)}, got {name!r}."
         )
     return FAMILIES[key]
+
+
+#: Custom OpenCV dictionaries registered from files, by family name.
+_CUSTOM: dict[str, Any] = {}
+
+
+def opencv_dictionary(family: Family) -> Any:
+    """The ``cv2.aruco.Dictionary`` of a family OpenCV decodes."""
+    if family.name in _CUSTOM:
+        return _CUSTOM[family.name]
+    if family.opencv is None:
+        raise InvalidInputError(
+            f"Expected a family OpenCV decodes, got {family.name!r}; use backend='apriltag'."
+        )
+    return cv2.aruco.getPredefinedDictionary(family.opencv)
+
+
+def register_dictionary_file(path: str | Path, name: str | None = None) -> Family:
+    """Register a custom ArUco dictionary from OpenCV's YAML format and return its family.
+
+    The file has ``nmarkers``, ``markersize`` and ``marker_<i>`` bit strings (row-major,
+    1 = white), as written by OpenCV's tutorials (``tutorial_dict.yml``). The family's name is
+    ``name`` or the file's stem; its ids are the marker indices.
+    """
+    file = Path(path)
+    fs = cv2.FileStorage(str(file), cv2.FILE_STORAGE_READ)
+    try:
+        if not fs.isOpened():
+            raise PosekitError(f"{file}: not a readable OpenCV dictionary file.")
+        count = int(fs.getNode("nmarkers").real())
+        size = int(fs.getNode("markersize").real())
+        if count <= 0 or size <= 0:
+            raise PosekitError(
+                f"{file}: expected positive nmarkers and markersize, got {count} and {size}."
+            )
+        rows = []
+        for i in range(count):
+            bits = fs.getNode(f"marker_{i}").string()
+            if len(bits) != size * size or set(bits) - {"0", "1"}:
+                raise PosekitError(
+                    f"{file}: key 'marker_{i}': expected {size * size} bits of 0/1, got {bits!r}."
+                )
+            grid = np.array([int(b) for b in bits], dtype=np.uint8).reshape(size, size)
+            rows.append(cv2.aruco.Dictionary.getByteListFromBits(grid))
+    finally:
+        fs.release()
+    dictionary = cv2.aruco.Dictionary(np.concatenate(rows), size, 0)
+    family = Family(name or file.stem, None, None, size + 2, size + 4)
+    FAMILIES[family.name] = family
+    _BY_LOWER[family.name.lower()] = family.name
+    _CUSTOM[family.name] = dictionary
+    return family

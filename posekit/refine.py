@@ -29,7 +29,13 @@ from posekit.validation import FloatArray
 __all__ = ["EdgeFit", "refine_corners", "refine_quads"]
 
 _INV_SQRT_2PI = 1.0 / np.sqrt(2.0 * np.pi)
-_ITERATIONS = 3
+_ITERATIONS = 6
+#: Smallest cell (pixels) whose sides are fitted: below it the band cannot avoid the data bits.
+MIN_CELL_PX = 3.5
+#: Largest corner move accepted from a fit (pixels): the detectors are better than this.
+MAX_SHIFT_PX = 1.5
+#: Fitted edge width s must lie in this range (pixels) for a side to count as fitted.
+_BLUR_RANGE = (0.1, 3.0)
 _MIN_PIXELS = 12
 #: Columns (or rows) sampled along one side at most; longer sides are strided.
 _MAX_STEPS = 100
@@ -228,7 +234,9 @@ def _fit_edges(
             break
     n = np.stack([np.cos(params[:, 0]), np.sin(params[:, 0])], -1)
     ok = enough & np.isfinite(params).all(1)
-    ok &= (params[:, 6] > 0.05) & (params[:, 6] < 4.0) & (np.abs(params[:, 4]) > 5.0)
+    rms = np.sqrt(cost / np.maximum(counts, 1))
+    ok &= (params[:, 6] > _BLUR_RANGE[0]) & (params[:, 6] < _BLUR_RANGE[1])
+    ok &= (np.abs(params[:, 4]) > 20.0) & (rms < 0.2 * np.abs(params[:, 4]))
     return n, params[:, 1] + (n * origin).sum(-1), params[:, 6], params[:, 4], ok
 
 
@@ -238,7 +246,7 @@ def refine_quads(
     cells: npt.ArrayLike,
     camera: Camera | None = None,
     *,
-    max_shift: float = 3.0,
+    max_shift: float = MAX_SHIFT_PX,
 ) -> list[EdgeFit]:
     """Refine the corners of several tags at once by fitting their sides.
 
@@ -300,7 +308,12 @@ def refine_quads(
     results = []
     for i in range(len(quads)):
         shift = float(np.linalg.norm(refined[i] - quads[i], axis=1).max())
-        good = bool(ok_tag[i] and np.isfinite(refined[i]).all() and shift <= max_shift)
+        good = bool(
+            ok_tag[i]
+            and cell_px[i] >= MIN_CELL_PX
+            and np.isfinite(refined[i]).all()
+            and shift <= max_shift
+        )
         results.append(
             EdgeFit(
                 refined[i].copy() if good else quads[i].copy(),
@@ -319,7 +332,7 @@ def refine_corners(
     cells: int,
     camera: Camera | None = None,
     *,
-    max_shift: float = 3.0,
+    max_shift: float = MAX_SHIFT_PX,
 ) -> EdgeFit:
     """Refine the four corners ``(4, 2)`` of one tag; see :func:`refine_quads`."""
     return refine_quads(gray, np.asarray(corners)[None], [cells], camera, max_shift=max_shift)[0]

@@ -32,8 +32,9 @@ _TO_POSEKIT_ORDER = [3, 2, 1, 0]
 class AprilTagBackend:
     """Detect AprilTag families with the AprilTag 3 library.
 
-    Parameters take the library's defaults (those of ``apriltag-python``): ``decimate=2.0``,
-    ``blur=0.0``, ``refine_edges=True``, ``threads=1``, ``max_hamming=1``.
+    Parameters take the libraries' defaults: ``decimate=2.0``,
+    ``blur=0.0``, ``refine_edges=True``, ``threads=1`` (apriltag-python's) and ``max_hamming=2``
+    (the C library's own default for a family; apriltag-python's is 1).
     """
 
     name = "apriltag"
@@ -46,7 +47,7 @@ class AprilTagBackend:
         blur: float = 0.0,
         refine_edges: bool = True,
         threads: int = 1,
-        max_hamming: int = 1,
+        max_hamming: int = 2,
     ) -> None:
         import apriltag  # the C extension loads libapriltag.so.3; see docs/conventions.md
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from posekit.detection import Detection, quad_center
 from posekit.errors import InvalidInputError
-from posekit.families import get_family
+from posekit.families import get_family, opencv_dictionary
 from posekit.image import GrayImage
 
 __all__ = ["ArucoBackend"]
@@ -63,11 +63,7 @@ class ArucoBackend:
         self._detectors: list[tuple[str, int, Any]] = []
         for name in self.families:
             family = get_family(name)
-            if family.opencv is None:
-                raise InvalidInputError(
-                    f"Expected a family OpenCV decodes, got {name!r}; use backend='apriltag'."
-                )
-            dictionary = cv2.aruco.getPredefinedDictionary(family.opencv)
+            dictionary = opencv_dictionary(family)
             self._detectors.append(
                 (name, family.opencv_turns, cv2.aruco.ArucoDetector(dictionary, params))
             )

@@ -1,0 +1,263 @@
+"""Detection and pose against rendered ground truth: conventions, both backends, both IPPE
+solutions, the a,b,d,f,g,h agreement with solvePnP, input handling and thread safety."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import posekit
+from posekit import Camera, Detector, ImageError, InvalidInputError, angle_between
+from posekit.backends.apriltag import APRILTAG_PIXEL_OFFSET, AprilTagBackend
+from posekit.pose import tag_object_points
+from tests.conftest import scene, tag_spec
+
+
+def deg(r1: np.ndarray, r2: np.ndarray) -> float:
+    return float(np.degrees(angle_between(r1, r2)))
+
+
+@pytest.fixture(scope="module")
+def one_tag() -> tuple[Camera, np.ndarray, posekit.Detection, object]:
+    spec, image, truth = scene(tag_spec())
+    return spec.camera_model(), image, truth[0], spec
+
+
+@pytest.mark.parametrize("backend", ["apriltag", "aruco"])
+def test_corners_frame_and_pose_match_ground_truth(backend: str, one_tag: tuple) -> None:
+    camera, image, truth, _ = one_tag
+    (det,) = posekit.detect(image, backend=backend, camera=camera, tag_size=0.16)
+    assert det.family == "tag36h11" and det.id == truth.id and det.refined
+    assert np.abs(det.corners - truth.corners).max() < 0.05
+    assert np.linalg.norm(det.center - camera.project(truth.t)) < 0.05
+    pose = det.pose
+    assert pose is not None
+    assert deg(pose.tag2cam.R, truth.R) < 0.1
+    assert np.linalg.norm(pose.tag2cam.t - truth.t) / np.linalg.norm(truth.t) < 1e-3
+    assert pose.pnp_agreement_deg < 1e-9
+    np.testing.assert_allclose(pose.nose, truth.nose, atol=2e-4)
+    np.testing.assert_allclose(pose.side, truth.side, atol=2e-4)
+
+
+def test_apriltag_library_corners_sit_half_a_pixel_off_opencv_convention(one_tag: tuple) -> None:
+    """Pins DEVELOPERS.md: the library's corners are +0.5 px in x and y against the truth."""
+    _, image, truth, _ = one_tag
+    (det,) = AprilTagBackend().detect(image)
+    library = det.corners + APRILTAG_PIXEL_OFFSET  # as the library reported them
+    offset = (library - truth.corners).mean(axis=0)
+    np.testing.assert_allclose(offset, [0.5, 0.5], atol=0.05)
+    assert np.abs(det.corners - truth.corners).max() < 0.1
+
+
+def test_opencv_image_of_an_apriltag_is_the_upright_tag_turned_180_degrees(one_tag: tuple) -> None:
+    """Pins DEVELOPERS.md: OpenCV's corner 0 is the AprilTag-upright bottom-right corner, and a
+    frame built on OpenCV's own order is the true frame turned 180 degrees about the normal."""
+    camera, image, truth, _ = one_tag
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+    corners, ids, _ = cv2.aruco.ArucoDetector(dictionary).detectMarkers(image)
+    assert ids.ravel().tolist() == [truth.id]
+    opencv = corners[0].reshape(4, 2)
+    for i in range(4):  # OpenCV corner i falls on upright corner i + 2: TL on BR, TR on BL, ...
+        distances = np.linalg.norm(truth.corners - opencv[i], axis=1)
+        assert distances.argmin() == (i + 2) % 4 and distances.min() < 1.5
+    ok, rvec, _tvec = cv2.solvePnP(
+        tag_object_points(0.16), opencv, camera.K, None, flags=cv2.SOLVEPNP_IPPE_SQUARE
+    )
+    assert ok
+    R_opencv = cv2.Rodrigues(rvec)[0]
+    about_normal = np.diag([-1.0, -1.0, 1.0])  # 180 degrees about the tag's z
+    assert deg(R_opencv, truth.R @ about_normal) < 2.0  # integer corners: about a degree
+    assert deg(R_opencv, truth.R) > 179.0
+
+
+def test_both_backends_agree_on_one_tag(one_tag: tuple) -> None:
+    camera, image, _, _ = one_tag
+    (a,) = posekit.detect(image, backend="apriltag", camera=camera, tag_size=0.16)
+    (b,) = posekit.detect(image, backend="aruco", camera=camera, tag_size=0.16)
+    assert np.abs(a.corners - b.corners).max() < 0.03
+    assert a.pose is not None and b.pose is not None
+    assert deg(a.pose.tag2cam.R, b.pose.tag2cam.R) < 0.05
+    assert a.pose.orientation.angle_to(b.pose.orientation, degrees=True) < 0.05
+
+
+def test_both_ippe_solutions_are_reported_best_first() -> None:
+    camera_spec, image, truth = scene(tag_spec(tilt_deg=(35.0, 10.0)))
+    camera = camera_spec.camera_model()
+    (det,) = posekit.detect(image, camera=camera, tag_size=0.16)
+    pose = det.pose
+    assert pose is not None and len(pose.solutions) == 2
+    best, other = pose.solutions
+    assert best.reprojection_error <= other.reprojection_error
+    assert pose.ambiguity == pytest.approx(best.reprojection_error / other.reprojection_error)
+    assert deg(best.tag2cam.R, truth[0].R) < 0.2
+    assert deg(other.tag2cam.R, truth[0].R) > 5.0  # the flip about the line of sight
+    # Each reported error is the RMS reprojection error of its own solution.
+    obj = tag_object_points(0.16)
+    for sol in pose.solutions:
+        projected = camera.project(sol.tag2cam.apply(obj))
+        rms = np.sqrt(((projected - det.corners) ** 2).sum(1).mean())
+        assert sol.reprojection_error == pytest.approx(rms, rel=1e-9)
+    assert pose.reprojection_error <= best.reprojection_error + 1e-12
+
+
+def test_near_frontal_tag_is_flagged_ambiguous() -> None:
+    spec, image, _ = scene(tag_spec(distance=3.0, tilt_deg=(1.0, 1.0)))
+    (det,) = posekit.detect(image, camera=spec.camera_model(), tag_size=0.16)
+    assert det.pose is not None
+    assert det.pose.ambiguity > 0.3
+
+
+def test_camera_orientation_is_the_optical_axis_in_the_tag_frame(one_tag: tuple) -> None:
+    camera, image, _truth, _ = one_tag
+    (det,) = posekit.detect(image, camera=camera, tag_size=0.16)
+    assert det.pose is not None
+    cam2tag = det.pose.cam2tag
+    R = det.pose.camera_orientation.as_matrix()
+    np.testing.assert_allclose(R[:, 0], cam2tag.R[:, 2], atol=1e-12)  # nose: optical axis
+    np.testing.assert_allclose(R[:, 1], -cam2tag.R[:, 0], atol=1e-12)  # side: camera left
+    # The camera looks at the tag: its nose points from the camera towards the tag centre.
+    towards_tag = -cam2tag.t / np.linalg.norm(cam2tag.t)
+    assert R[:, 0] @ towards_tag > 0.9
+
+
+def test_lens_distortion_is_undistorted_with_the_cameras_model() -> None:
+    spec, image, truth = scene(tag_spec(offset=(0.35, 0.2)), dist=(-0.3, 0.09, 0.0, 0.0, 0.0))
+    camera = spec.camera_model()
+    (det,) = posekit.detect(image, camera=camera, tag_size=0.16)
+    assert det.pose is not None
+    assert np.abs(det.corners - truth[0].corners).max() < 0.06
+    assert deg(det.pose.tag2cam.R, truth[0].R) < 0.15
+    pinhole = Camera(camera.K, width=1280, height=720)
+    wrong = posekit.estimate_pose(det, pinhole, 0.16)
+    assert deg(wrong.tag2cam.R, truth[0].R) > 1.0  # ignoring the coefficients costs degrees
+
+
+def test_several_families_in_one_call_and_sizes_per_id() -> None:
+    spec, image, truth = scene(
+        tag_spec("tag36h11", 3, offset=(-0.25, 0.0)),
+        tag_spec("tag25h9", 5, size=0.08, offset=(0.25, 0.0)),
+    )
+    camera = spec.camera_model()
+    dets = posekit.detect(
+        image,
+        families=("tag36h11", "tag25h9"),
+        camera=camera,
+        tag_size=0.16,
+        tag_sizes={("tag25h9", 5): 0.08},
+    )
+    assert [(d.family, d.id) for d in dets] == [("tag25h9", 5), ("tag36h11", 3)]
+    by_family = {t.family: t for t in truth}
+    for det in dets:
+        assert det.pose is not None
+        t_true = by_family[det.family].t
+        assert np.linalg.norm(det.pose.tag2cam.t - t_true) / np.linalg.norm(t_true) < 2e-3
+        assert det.pose.tag_size == by_family[det.family].size
+
+
+def test_image_inputs_give_the_same_detections(one_tag: tuple, tmp_path: Path) -> None:
+    _, image, _, _ = one_tag
+    path = tmp_path / "tag.png"
+    cv2.imwrite(str(path), image)
+    bgr = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    variants = {
+        "path": path,
+        "str": str(path),
+        "gray": image,
+        "bgr": bgr,
+        "bgra": cv2.cvtColor(bgr, cv2.COLOR_BGR2BGRA),
+        "uint16": image.astype(np.uint16) * 257,
+    }
+    detector = Detector()
+    reference = detector.detect(image)[0].corners
+    for name, value in variants.items():
+        (det,) = detector.detect(value)
+        np.testing.assert_allclose(det.corners, reference, atol=1e-9, err_msg=name)
+
+
+def test_bad_images_raise_image_error(tmp_path: Path) -> None:
+    corrupt = tmp_path / "corrupt.png"
+    corrupt.write_bytes(b"\x89PNG\r\n\x1a\n not really")
+    empty = tmp_path / "empty.jpg"
+    empty.write_bytes(b"")
+    cases: list[tuple[object, str]] = [
+        (tmp_path / "missing.png", "missing.png: no such image file"),
+        (corrupt, "corrupt.png: not a readable image"),
+        (empty, "empty.jpg: empty file"),
+        (tmp_path, "not a file"),
+        (np.zeros((0, 0), np.uint8), "non-empty image"),
+        (np.zeros((10, 10), np.float32), "dtype uint8 or uint16"),
+        (np.zeros((10, 10, 2), np.uint8), r"shape \(H, W\)"),
+        ([[1, 2]], "a path or a numpy array"),
+    ]
+    for value, message in cases:
+        with pytest.raises(ImageError, match=message):
+            posekit.detect(value)
+
+
+def test_bad_arguments_raise_posekit_errors(one_tag: tuple) -> None:
+    camera, image, _, _ = one_tag
+    with pytest.raises(InvalidInputError, match="tag_size to be a finite number > 0"):
+        posekit.detect(image, camera=camera, tag_size=0.0)
+    with pytest.raises(InvalidInputError, match="tag_size to be a finite number > 0"):
+        posekit.estimate_pose(posekit.detect(image)[0], camera, -1.0)
+    with pytest.raises(InvalidInputError, match="K to be invertible"):
+        Camera(np.array([[0.0, 0, 1], [0, 0, 1], [0, 0, 1]]))
+    with pytest.raises(InvalidInputError, match="family to be one of"):
+        posekit.detect(image, families=("tag99h1",))
+    with pytest.raises(InvalidInputError, match="backend to be one of"):
+        posekit.detect(image, backend="magic")
+    with pytest.raises(InvalidInputError, match="apriltag backend decodes"):
+        posekit.detect(image, families=("DICT_4X4_50",))
+    with pytest.raises(InvalidInputError, match=r"use camera\.scaled"):
+        posekit.detect(cv2.resize(image, (640, 360)), camera=camera, tag_size=0.16)
+
+
+def test_scaled_camera_accepts_a_resized_image(one_tag: tuple) -> None:
+    camera, image, truth, _ = one_tag
+    small = cv2.resize(image, (640, 360), interpolation=cv2.INTER_AREA)
+    (det,) = posekit.detect(small, camera=camera.scaled(640, 360), tag_size=0.16)
+    assert det.pose is not None
+    assert deg(det.pose.tag2cam.R, truth.R) < 0.5
+    assert abs(det.pose.distance / np.linalg.norm(truth.t) - 1.0) < 5e-3
+
+
+def test_one_detector_from_several_threads() -> None:
+    images = [scene(tag_spec(tag_id=i, offset=(0.05 * i, 0.0)), seed=i)[1] for i in range(4)]
+    detector = Detector(families=("tag36h11",))
+    serial = [[d.corners for d in detector.detect(im)] for im in images]
+    results: dict[int, list[list[np.ndarray]]] = {}
+    errors: list[BaseException] = []
+
+    def work(k: int) -> None:
+        try:
+            results[k] = [[d.corners for d in detector.detect(im)] for im in images * 3]
+        except BaseException as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    for k in range(4):
+        for got, want in zip(results[k], serial * 3, strict=True):
+            assert len(got) == len(want) == 1
+            np.testing.assert_array_equal(got[0], want[0])
+
+
+def test_pnp_agreement_on_many_rendered_tags_both_backends() -> None:
+    from data_synth.presets import make_scenes
+    from data_synth.render import render_scene
+
+    for spec in make_scenes("standard", 6, seed=42):
+        image, _ = render_scene(spec)
+        camera = spec.camera_model()
+        for backend in ("apriltag", "aruco"):
+            for det in posekit.detect(image, backend=backend, camera=camera, tag_size=0.16):
+                assert det.pose is not None
+                assert det.pose.pnp_agreement_deg < 1e-9
