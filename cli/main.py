@@ -1,4 +1,7 @@
-"""Entry point of the ``posekit`` command: dispatch to one module per command."""
+"""Entry point of the ``posekit`` command: parse, dispatch, turn errors into exit codes.
+
+Exit status: 0 all fine, 1 some inputs failed, 2 a usage or configuration error.
+"""
 
 from __future__ import annotations
 
@@ -7,18 +10,28 @@ import sys
 from collections.abc import Sequence
 
 import posekit
-from posekit_cli import demo
+from posekit.errors import PosekitError
+from posekit_cli import annotate, demo, detect, eval, synth
+
+EXAMPLE = """examples:
+  posekit demo
+  posekit detect photos/ --camera camera.yaml --tag-size 0.16 --out poses.jsonl
+  posekit annotate photos/ --camera camera.yaml --tag-size 0.16 --out-dir annotated/
+  posekit synth --out synth/easy --preset easy --scenes 50
+  posekit eval synth/easy"""
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="posekit",
         description="Camera pose from AprilTag and ArUco markers.",
-        epilog="Example: posekit demo --out-dir demo-out",
+        epilog=EXAMPLE,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"posekit {posekit.__version__}")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
-    demo.add_parser(commands)
+    for module in (detect, annotate, demo, synth, eval):
+        module.add_parser(commands)
     return parser
 
 
@@ -26,9 +39,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
-        parser.print_help()
+        parser.print_help(sys.stderr)
         return 2
-    code: int = args.run(args)
+    try:
+        code: int = args.run(args)
+    except PosekitError as exc:
+        print(f"posekit {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"posekit {args.command}: interrupted", file=sys.stderr)
+        return 130
     return code
 
 

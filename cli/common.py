@@ -1,0 +1,130 @@
+"""Arguments shared by the commands, and turning them into library configuration."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from posekit.batch import DetectorConfig, expand_inputs
+from posekit.camera import Camera
+from posekit.errors import PosekitError
+from posekit.image import load_image
+
+CAMERA_HELP = (
+    "no camera given: pass --camera FILE (OpenCV YAML/XML/JSON, ROS camera_info YAML, or JSON "
+    '{"fx", "fy", "cx", "cy", "dist", "width", "height"}), or --fov DEGREES for an approximate '
+    "camera from the horizontal field of view"
+)
+
+
+class UsageError(PosekitError):
+    """A mistake in the command line: exit status 2."""
+
+
+def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "paths", nargs="+", metavar="PATH", help="images, folders, globs or video files"
+    )
+    parser.add_argument("--camera", metavar="FILE", help="camera calibration file")
+    parser.add_argument(
+        "--fov",
+        type=float,
+        metavar="DEGREES",
+        help="approximate camera from the horizontal field of view",
+    )
+    parser.add_argument(
+        "--tag-size",
+        type=float,
+        metavar="METRES",
+        required=True,
+        help="side of the detection square (docs/conventions.md)",
+    )
+    parser.add_argument(
+        "--sizes", metavar="FILE", help='YAML/JSON mapping of id (or "family:id") to size in metres'
+    )
+    parser.add_argument(
+        "--family",
+        action="append",
+        metavar="NAME",
+        help="tag family (repeatable; default tag36h11)",
+    )
+    parser.add_argument("--backend", choices=("apriltag", "aruco"), default="apriltag")
+    parser.add_argument("--decimate", type=float, help="AprilTag quad decimation (default 2)")
+    parser.add_argument(
+        "--no-refine",
+        action="store_true",
+        help="keep the backend's corners (no sub-pixel edge fit)",
+    )
+    parser.add_argument("--workers", type=int, metavar="N", help="parallel workers (default: CPUs)")
+    parser.add_argument("--recursive", action="store_true", help="descend into subfolders")
+    parser.add_argument(
+        "--every", type=int, default=1, metavar="K", help="for videos, every K-th frame"
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    parser.add_argument("--force", action="store_true", help="overwrite existing output")
+
+
+def _read_sizes(path: str) -> dict[Any, float]:
+    file = Path(path)
+    if not file.is_file():
+        raise UsageError(f"{file}: no such sizes file.")
+    try:
+        data = (
+            yaml.safe_load(file.read_text())
+            if file.suffix != ".json"
+            else json.loads(file.read_text())
+        )
+    except (yaml.YAMLError, json.JSONDecodeError) as exc:
+        raise UsageError(f"{file}: not valid YAML/JSON ({exc}).") from exc
+    if not isinstance(data, dict):
+        raise UsageError(f"{file}: expected a mapping of id to size, got {type(data).__name__}.")
+    sizes: dict[Any, float] = {}
+    for key, value in data.items():
+        text = str(key)
+        try:
+            if ":" in text:
+                family, marker = text.split(":", 1)
+                sizes[(family, int(marker))] = float(value)
+            else:
+                sizes[int(text)] = float(value)
+        except ValueError as exc:
+            raise UsageError(
+                f"{file}: key {key!r}: expected an id or family:id with a size, got {value!r}."
+            ) from exc
+    return sizes
+
+
+def detector_config(args: argparse.Namespace, warn: Any) -> DetectorConfig:
+    if args.camera is None and args.fov is None:
+        raise UsageError(CAMERA_HELP)
+    if args.camera is not None:
+        camera = Camera.from_file(args.camera)
+    else:
+        items = expand_inputs(args.paths, recursive=args.recursive)
+        first = next((p for p, _ in items if Path(p).is_file()), None)
+        if first is None:
+            raise UsageError(f"No input images found in {', '.join(args.paths)}.")
+        height, width = load_image(first).shape[:2]
+        camera = Camera.from_fov(width, height, args.fov)
+        warn(
+            f"warning: approximate camera from --fov {args.fov:g} for {width}x{height} images "
+            "(square pixels, centred, no distortion): poses are approximate"
+        )
+    options: dict[str, Any] = {}
+    if args.decimate is not None:
+        if args.backend != "apriltag":
+            raise UsageError("--decimate applies to the apriltag backend only.")
+        options["decimate"] = args.decimate
+    return DetectorConfig(
+        families=tuple(args.family or ("tag36h11",)),
+        backend=args.backend,
+        camera=camera,
+        tag_size=args.tag_size,
+        tag_sizes=_read_sizes(args.sizes) if args.sizes else None,
+        refine=not args.no_refine,
+        options=options,
+    )

@@ -1,0 +1,56 @@
+"""``posekit detect``: one record per detection, JSON Lines or CSV."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from posekit.batch import detect_files
+from posekit_cli.common import add_detector_arguments, detector_config
+
+EXAMPLE = """example:
+  posekit detect photos/ --camera camera.yaml --tag-size 0.16 --out poses.jsonl
+  posekit detect clip.mp4 --every 5 --fov 70 --tag-size 0.1 --format csv --out -"""
+
+
+def add_parser(commands: Any) -> None:
+    parser = commands.add_parser(
+        "detect",
+        help="detect tags and write their poses",
+        description="Detect tags in images, folders, globs or videos and write one record per "
+        "detection (schema in docs/output.md).",
+        epilog=EXAMPLE,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_detector_arguments(parser)
+    parser.add_argument("--out", default="-", metavar="FILE", help="output file, - for stdout")
+    parser.add_argument("--format", choices=("jsonl", "csv"), default="jsonl")
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    warn = _warner(args.quiet)
+    config = detector_config(args, warn)
+    summary = detect_files(
+        inputs=args.paths,
+        config=config,
+        out=args.out,
+        fmt=args.format,
+        workers=args.workers,
+        every=args.every,
+        recursive=args.recursive,
+        force=args.force,
+        quiet=args.quiet,
+        warn=warn,
+    )
+    if not args.quiet:
+        print(f"posekit detect: {summary.line()}", file=sys.stderr)
+    return 1 if summary.failures else 0
+
+
+def _warner(quiet: bool) -> Any:
+    def warn(message: str) -> None:
+        print(message, file=sys.stderr)
+
+    return warn

@@ -1,0 +1,132 @@
+"""Datasets on disk: ``images/*.png``, ``camera.yaml`` and ``truth.jsonl`` (docs/output.md)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from data_synth.presets import get_preset, make_scenes
+from data_synth.render import TagTruth, render_scene
+from data_synth.spec import SceneSpec
+from posekit.errors import PosekitError
+
+__all__ = ["TruthImage", "read_truth", "write_dataset"]
+
+
+@dataclass(frozen=True)
+class TruthImage:
+    """One line of ``truth.jsonl``."""
+
+    image: str
+    preset: str
+    tags: tuple[TagTruth, ...]
+    camera: dict[str, Any]
+
+
+def write_dataset(
+    *, out: str | Path, preset: str, scenes: int, seed: int = 0, force: bool = False
+) -> Path:
+    """Render ``scenes`` scenes of ``preset`` into ``out``; return the truth file's path.
+
+    All scenes of a preset share one camera (the first scene's), so that one ``camera.yaml``
+    describes the folder. Deterministic: one seed gives byte-identical files.
+    """
+    get_preset(preset)
+    if scenes < 1:
+        raise PosekitError(f"Expected --scenes to be at least 1, got {scenes}.")
+    folder = Path(out)
+    truth_path = folder / "truth.jsonl"
+    if truth_path.exists() and not force:
+        raise PosekitError(f"{truth_path}: already exists; pass --force to overwrite it.")
+    (folder / "images").mkdir(parents=True, exist_ok=True)
+    specs = make_scenes(preset, scenes, seed)
+    shared = specs[0].camera
+    specs = [SceneSpec.from_dict({**_spec_dict(s), "camera": _camera_dict(shared)}) for s in specs]
+    specs[0].camera_model().to_file(folder / "camera.yaml")
+    lines = []
+    for i, spec in enumerate(specs):
+        image, truths = render_scene(spec)
+        name = f"images/{preset}_{seed:04d}_{i:05d}.png"
+        if not cv2.imwrite(str(folder / name), image, [cv2.IMWRITE_PNG_COMPRESSION, 6]):
+            raise PosekitError(f"{folder / name}: could not write the image.")
+        lines.append(
+            json.dumps(
+                {
+                    "image": name,
+                    "preset": preset,
+                    "camera": _camera_dict(spec.camera),
+                    "tags": [t.as_dict() for t in truths],
+                },
+                sort_keys=True,
+            )
+        )
+    truth_path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return truth_path
+
+
+def _spec_dict(spec: SceneSpec) -> dict[str, Any]:
+    result: dict[str, Any] = json.loads(spec.to_json())
+    return result
+
+
+def _camera_dict(camera: Any) -> dict[str, Any]:
+    return {
+        "fx": camera.fx,
+        "fy": camera.fy,
+        "cx": camera.cx,
+        "cy": camera.cy,
+        "dist": list(camera.dist),
+        "model": camera.model,
+    }
+
+
+def _tag_from_dict(data: dict[str, Any], where: str) -> TagTruth:
+    try:
+        R = np.array(data["tag2cam"]["R"], dtype=np.float64).reshape(3, 3)
+        t = np.array(data["tag2cam"]["t"], dtype=np.float64).reshape(3)
+        return TagTruth(
+            family=str(data["family"]),
+            id=int(data["id"]),
+            size=float(data["size"]),
+            R=R,
+            t=t,
+            corners=np.array(data["corners"], dtype=np.float64).reshape(4, 2),
+            visible_fraction=float(data.get("visible_fraction", 1.0)),
+            nose=np.array(data["nose"], dtype=np.float64).reshape(3),
+            side=np.array(data["side"], dtype=np.float64).reshape(3),
+            abdfgh=np.array(data["abdfgh"], dtype=np.float64).reshape(6),
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise PosekitError(f"{where}: a tag does not parse ({type(exc).__name__}: {exc}).") from exc
+
+
+def read_truth(folder: str | Path) -> list[TruthImage]:
+    """Read ``folder/truth.jsonl``; a line that does not parse is an error naming it."""
+    path = Path(folder) / "truth.jsonl"
+    if not path.is_file():
+        raise PosekitError(f"{path}: no such file; is {folder} a folder made by posekit synth?")
+    out = []
+    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+        if not line.strip():
+            continue
+        where = f"{path}:{number}"
+        try:
+            data = json.loads(line)
+        except json.JSONDecodeError as exc:
+            raise PosekitError(f"{where}: not valid JSON ({exc.msg}).") from exc
+        if not isinstance(data, dict) or "image" not in data or "tags" not in data:
+            raise PosekitError(f"{where}: expected an object with 'image' and 'tags'.")
+        out.append(
+            TruthImage(
+                image=str(data["image"]),
+                preset=str(data.get("preset", "unknown")),
+                tags=tuple(_tag_from_dict(t, where) for t in data["tags"]),
+                camera=data.get("camera", {}),
+            )
+        )
+    return out

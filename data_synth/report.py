@@ -1,0 +1,164 @@
+"""``posekit eval``: run the pipeline on a synthetic folder and report against its truth."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from data_synth.dataset import read_truth
+from data_synth.evaluate import Match, Summary, match_detections, summarize
+from posekit.camera import Camera
+from posekit.detect import Detector
+from posekit.errors import PosekitError
+from posekit.image import load_image
+
+__all__ = ["DISTANCE_BINS", "TILT_BINS", "EvalReport", "evaluate_dataset", "format_report"]
+
+DISTANCE_BINS = (0.0, 1.0, 2.0, 3.5, 6.0, 100.0)
+TILT_BINS = (0.0, 20.0, 40.0, 60.0, 90.0)
+
+
+@dataclass
+class EvalReport:
+    """Summaries per backend: overall, per preset, per distance and per tilt bin."""
+
+    folder: str
+    backends: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"folder": self.folder, "backends": self.backends}
+
+
+def _bins(matches: list[Match], key: str, edges: Sequence[float]) -> dict[str, Summary]:
+    out = {}
+    for lo, hi in itertools.pairwise(edges):
+        chosen = [m for m in matches if lo <= getattr(m, key) < hi]
+        if chosen:
+            out[f"{lo:g}-{hi:g}"] = summarize(chosen)
+    return out
+
+
+def evaluate_dataset(
+    *,
+    folder: str | Path,
+    backends: Sequence[str] = ("apriltag",),
+    report_dir: str | Path | None = None,
+) -> EvalReport:
+    """Detect in every image of a ``posekit synth`` folder and compare with ``truth.jsonl``."""
+    root = Path(folder)
+    truth = read_truth(root)
+    camera_file = root / "camera.yaml"
+    if not camera_file.is_file():
+        raise PosekitError(f"{camera_file}: no such file; is {root} a posekit synth folder?")
+    camera = Camera.from_file(camera_file)
+    report = EvalReport(str(root))
+    images = [(entry, load_image(root / entry.image)) for entry in truth]
+    for backend in backends:
+        sizes = {(t.family, t.id): t.size for entry in truth for t in entry.tags}
+        families = sorted({t.family for entry in truth for t in entry.tags}) or ["tag36h11"]
+        detector = Detector(
+            families,
+            backend=backend,
+            camera=camera,
+            tag_size=next(iter(sizes.values()), 0.16),
+            tag_sizes=sizes,
+        )
+        matches: list[Match] = []
+        false_positives = 0
+        per_preset: dict[str, list[Match]] = {}
+        start = time.perf_counter()
+        outputs = [detector.detect(image) for _entry, image in images]
+        seconds = time.perf_counter() - start
+        for (entry, _image), detections in zip(images, outputs, strict=True):
+            found, fps = match_detections(detections, list(entry.tags))
+            matches.extend(found)
+            false_positives += len(fps)
+            per_preset.setdefault(entry.preset, []).extend(found)
+        overall = summarize(matches, false_positives)
+        overall.extra["images_per_second"] = len(images) / seconds if seconds > 0 else float("nan")
+        report.backends[backend] = {
+            "overall": overall.as_dict(),
+            "presets": {k: summarize(v).as_dict() for k, v in per_preset.items()},
+            "distance_m": {
+                k: s.as_dict() for k, s in _bins(matches, "distance", DISTANCE_BINS).items()
+            },
+            "tilt_deg": {k: s.as_dict() for k, s in _bins(matches, "tilt_deg", TILT_BINS).items()},
+            "_matches": matches,
+        }
+    if report_dir is not None:
+        _write_report(report, Path(report_dir))
+    return report
+
+
+def _write_report(report: EvalReport, folder: Path) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    clean = {
+        "folder": report.folder,
+        "backends": {
+            name: {k: v for k, v in data.items() if not k.startswith("_")}
+            for name, data in report.backends.items()
+        },
+    }
+    (folder / "report.json").write_text(json.dumps(clean, indent=2, default=float) + "\n")
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:  # the optional 'plot' extra
+        return
+    fig_d, ax_d = plt.subplots(figsize=(6, 4))
+    fig_t, ax_t = plt.subplots(figsize=(6, 4))
+    fig_h, ax_h = plt.subplots(figsize=(6, 4))
+    for name, data in report.backends.items():
+        found = [m for m in data["_matches"] if m.detection is not None]
+        dist = np.array([m.distance for m in found])
+        tilt = np.array([m.tilt_deg for m in found])
+        rot = np.array([m.rotation_error_deg for m in found])
+        ax_d.scatter(dist, rot, s=8, label=name)
+        ax_t.scatter(tilt, rot, s=8, label=name)
+        ax_h.hist(rot[np.isfinite(rot)], bins=40, alpha=0.6, label=name)
+    for ax, xlabel, fig, file in (
+        (ax_d, "distance (m)", fig_d, "rotation_vs_distance.png"),
+        (ax_t, "tilt (deg)", fig_t, "rotation_vs_tilt.png"),
+        (ax_h, "rotation error (deg)", fig_h, "rotation_histogram.png"),
+    ):
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("rotation error (deg)" if ax is not ax_h else "tags")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(folder / file, dpi=100)
+        plt.close(fig)
+
+
+def format_report(report: EvalReport) -> str:
+    """The report as text tables, one row per group."""
+    header = (
+        f"{'backend':9s} {'group':16s} {'tags':>5s} {'recall':>7s} {'FP':>3s} "
+        f"{'corner med/p95 px':>18s} {'rot med/p95 deg':>16s} {'range med/p95 %':>16s} "
+        f"{'flips':>5s} {'agree deg':>9s}"
+    )
+    lines = [f"posekit eval: {report.folder}", header, "-" * len(header)]
+    for backend, data in report.backends.items():
+        groups = [("all", data["overall"])]
+        groups += [(f"preset {k}", v) for k, v in data["presets"].items()]
+        groups += [(f"dist {k} m", v) for k, v in data["distance_m"].items()]
+        groups += [(f"tilt {k} deg", v) for k, v in data["tilt_deg"].items()]
+        for group, s in groups:
+            lines.append(
+                f"{backend:9s} {group:16s} {s['tags']:5d} {s['recall']:7.3f} "
+                f"{s['false_positives']:3d} "
+                f"{s['corner_median_px']:8.4f}/{s['corner_p95_px']:<9.4f} "
+                f"{s['rotation_median_deg']:7.4f}/{s['rotation_p95_deg']:<8.4f} "
+                f"{s['range_median_pct']:7.4f}/{s['range_p95_pct']:<8.4f} "
+                f"{s['flips']:5d} {s['pnp_agreement_max_deg']:9.1e}"
+            )
+        lines.append(f"{backend:9s} images/s: {data['overall']['images_per_second']:.1f}")
+    return "\n".join(lines)

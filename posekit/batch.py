@@ -1,0 +1,398 @@
+"""Folders, globs and videos -> detection records, through one executor interface.
+
+The batch runs through anything shaped like ``concurrent.futures.Executor`` (``submit`` and
+futures): in-process for one worker, a process pool for several, and later any distributed
+engine that offers the same interface. Each worker builds its detector once. Results come back
+in input order whatever the worker count, with a bounded number of images in flight, so memory
+stays flat over long runs. A bad image becomes a failure in the summary; the batch goes on.
+"""
+
+from __future__ import annotations
+
+import glob
+import multiprocessing
+import os
+import sys
+import time
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from concurrent.futures import Executor, Future, ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from posekit.camera import Camera
+from posekit.detect import Detector
+from posekit.draw import annotate
+from posekit.errors import PosekitError
+from posekit.image import load_image
+from posekit.records import RecordWriter, detection_record
+
+__all__ = [
+    "IMAGE_SUFFIXES",
+    "VIDEO_SUFFIXES",
+    "BatchSummary",
+    "DetectorConfig",
+    "InlineExecutor",
+    "UnitResult",
+    "annotate_files",
+    "detect_files",
+    "expand_inputs",
+    "run_batch",
+]
+
+IMAGE_SUFFIXES = frozenset(
+    {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm", ".pnm"}
+)
+VIDEO_SUFFIXES = frozenset({".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg"})
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Everything a worker needs to build its :class:`~posekit.Detector` (picklable)."""
+
+    families: tuple[str, ...] = ("tag36h11",)
+    backend: str = "apriltag"
+    camera: Camera | None = None
+    tag_size: float | None = None
+    tag_sizes: Mapping[Any, float] | None = None
+    refine: bool = True
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+    def build(self) -> Detector:
+        return Detector(
+            self.families,
+            backend=self.backend,
+            camera=self.camera,
+            tag_size=self.tag_size,
+            tag_sizes=self.tag_sizes,
+            refine=self.refine,
+            **dict(self.options),
+        )
+
+
+@dataclass(frozen=True)
+class _Unit:
+    """One image to process: a file, or a frame of a video (then ``image`` is given)."""
+
+    source: str  # the input as the user named it
+    name: str  # relative output name (annotate)
+    frame: int | None = None
+    image: npt.NDArray[np.uint8] | None = None
+
+
+@dataclass(frozen=True)
+class UnitResult:
+    """What one image gave: its records, or the reason it failed."""
+
+    source: str
+    frame: int | None
+    records: tuple[dict[str, Any], ...] = ()
+    error: str | None = None
+
+
+@dataclass
+class BatchSummary:
+    """Counts over a batch, and the failures by input."""
+
+    images: int = 0
+    tags: int = 0
+    failures: list[tuple[str, str]] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def images_per_second(self) -> float:
+        return self.images / self.seconds if self.seconds > 0 else float("nan")
+
+    def line(self) -> str:
+        return (
+            f"{self.images} images, {self.tags} tags, {len(self.failures)} failed, "
+            f"{self.images_per_second:.1f} images/s"
+        )
+
+
+class InlineExecutor(Executor):
+    """An executor that runs each call at once in the calling thread (one worker)."""
+
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future[Any]:
+        future: Future[Any] = Future()
+        try:
+            future.set_result(fn(*args, **kwargs))
+        except BaseException as exc:
+            future.set_exception(exc)
+        return future
+
+
+# Worker side ---------------------------------------------------------------------------------
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(config: DetectorConfig, annotate_dir: str | None) -> None:
+    cv2.setNumThreads(1)
+    _WORKER["detector"] = config.build()
+    _WORKER["camera"] = config.camera
+    _WORKER["annotate_dir"] = annotate_dir
+
+
+def _process(unit: _Unit) -> UnitResult:
+    detector: Detector = _WORKER["detector"]
+    try:
+        image = unit.image if unit.image is not None else load_image(unit.source)
+        detections = detector.detect(image)
+        records = tuple(detection_record(unit.source, unit.frame, d) for d in detections)
+        out_dir = _WORKER["annotate_dir"]
+        if out_dir is not None:
+            target = Path(out_dir) / unit.name
+            target.parent.mkdir(parents=True, exist_ok=True)
+            drawn = annotate(
+                image if image.dtype == np.uint8 else _to8(image), detections, _WORKER["camera"]
+            )
+            if not cv2.imwrite(str(target), drawn):
+                raise PosekitError(f"{target}: could not write the annotated image.")
+        return UnitResult(unit.source, unit.frame, records)
+    except PosekitError as exc:
+        return UnitResult(unit.source, unit.frame, error=str(exc))
+    except (OSError, cv2.error) as exc:
+        return UnitResult(unit.source, unit.frame, error=f"{unit.source}: {exc}")
+
+
+def _to8(image: npt.NDArray[Any]) -> npt.NDArray[np.uint8]:
+    return np.asarray(cv2.convertScaleAbs(image, alpha=255.0 / 65535.0), dtype=np.uint8)
+
+
+# Inputs --------------------------------------------------------------------------------------
+
+
+def expand_inputs(paths: Sequence[str | Path], *, recursive: bool = False) -> list[tuple[str, str]]:
+    """Images and videos named by paths, folders and globs, as (path, output name) pairs.
+
+    Folders list their images (and videos) sorted; with ``recursive`` their subfolders too,
+    output names keep the relative path. A path that does not exist is kept, so that it fails
+    as an input of its own rather than vanishing.
+    """
+    items: list[tuple[str, str]] = []
+    suffixes = IMAGE_SUFFIXES | VIDEO_SUFFIXES
+    for raw in paths:
+        text = str(raw)
+        path = Path(text)
+        if path.is_dir():
+            pattern = "**/*" if recursive else "*"
+            for file in sorted(path.glob(pattern)):
+                if file.is_file() and file.suffix.lower() in suffixes:
+                    items.append((str(file), str(file.relative_to(path))))
+        elif glob.has_magic(text):
+            for match in sorted(glob.glob(text, recursive=recursive)):
+                file = Path(match)
+                if file.is_file() and file.suffix.lower() in suffixes:
+                    items.append((match, file.name))
+        else:
+            items.append((text, path.name))
+    return items
+
+
+def _units(items: Iterable[tuple[str, str]], every: int) -> Iterator[_Unit]:
+    for source, name in items:
+        if Path(source).suffix.lower() not in VIDEO_SUFFIXES:
+            yield _Unit(source, name)
+            continue
+        capture = cv2.VideoCapture(source)
+        if not capture.isOpened():
+            yield _Unit(source, name, frame=-1)  # fails in the worker, with its name
+            continue
+        index = 0
+        try:
+            while True:
+                ok, frame = capture.read()
+                if not ok:
+                    break
+                if index % every == 0:
+                    stem = Path(name).with_suffix("")
+                    pixels = np.asarray(frame, dtype=np.uint8)
+                    yield _Unit(source, f"{stem}/frame_{index:06d}.png", index, pixels)
+                index += 1
+        finally:
+            capture.release()
+
+
+def _process_or_fail(unit: _Unit) -> UnitResult:
+    if unit.frame == -1:
+        return UnitResult(unit.source, None, error=f"{unit.source}: not a readable video.")
+    return _process(unit)
+
+
+def run_batch(
+    items: Iterable[tuple[str, str]],
+    config: DetectorConfig,
+    *,
+    workers: int = 1,
+    every: int = 1,
+    annotate_dir: str | Path | None = None,
+    executor: Executor | None = None,
+) -> Iterator[UnitResult]:
+    """Process inputs in order through an executor; yields one result per image or frame.
+
+    ``executor`` may be any ``concurrent.futures.Executor`` whose workers were initialised
+    with ``_init_worker`` (as the default process pool is); by default one worker runs
+    in-process and more run in a process pool, each building its detector once.
+    """
+    if every < 1:
+        raise PosekitError(f"Expected --every to be at least 1, got {every}.")
+    out_dir = None if annotate_dir is None else str(annotate_dir)
+    own = executor is None
+    if executor is None:
+        if workers <= 1:
+            _init_worker(config, out_dir)
+            executor = InlineExecutor()
+        else:
+            # spawn, not fork: a child forked after OpenCV started its thread pool deadlocks
+            # in its first OpenCV call (cv2.setNumThreads in _init_worker, seen here).
+            executor = ProcessPoolExecutor(
+                max_workers=workers,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_init_worker,
+                initargs=(config, out_dir),
+            )
+    window = max(2, 4 * max(1, workers))
+    pending: deque[Future[UnitResult]] = deque()
+    try:
+        for unit in _units(items, every):
+            pending.append(executor.submit(_process_or_fail, unit))
+            while len(pending) >= window:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+    finally:
+        if own:
+            executor.shutdown(wait=True, cancel_futures=True)
+
+
+# The commands' library calls -----------------------------------------------------------------
+
+
+def _open_output(out: str | Path, force: bool) -> tuple[TextIO, bool]:
+    if str(out) == "-":
+        return sys.stdout, False
+    path = Path(out)
+    if path.exists() and not force:
+        raise PosekitError(f"{path}: already exists; pass --force to overwrite it.")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path.open("w", encoding="utf-8", newline=""), True
+
+
+def _progress(total: int | None, quiet: bool) -> Any:
+    if quiet or not sys.stderr.isatty():
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="img", file=sys.stderr, leave=False)
+
+
+def _drive(
+    items: list[tuple[str, str]],
+    config: DetectorConfig,
+    writer: RecordWriter,
+    *,
+    workers: int,
+    every: int,
+    annotate_dir: Path | None,
+    quiet: bool,
+    warn: Callable[[str], None],
+) -> BatchSummary:
+    summary = BatchSummary()
+    bar = _progress(len(items), quiet)
+    start = time.perf_counter()
+    try:
+        for result in run_batch(
+            items, config, workers=workers, every=every, annotate_dir=annotate_dir
+        ):
+            summary.images += 1
+            if result.error is not None:
+                summary.failures.append((result.source, result.error))
+                warn(f"warning: {result.error}")
+            else:
+                summary.tags += len(result.records)
+                writer.write(result.records)
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    summary.seconds = time.perf_counter() - start
+    return summary
+
+
+def _warn_stderr(message: str) -> None:
+    print(message, file=sys.stderr)
+
+
+def detect_files(
+    *,
+    inputs: Sequence[str | Path],
+    config: DetectorConfig,
+    out: str | Path = "-",
+    fmt: str = "jsonl",
+    workers: int | None = None,
+    every: int = 1,
+    recursive: bool = False,
+    force: bool = False,
+    quiet: bool = False,
+    warn: Callable[[str], None] = _warn_stderr,
+) -> BatchSummary:
+    """``posekit detect``: write one record per detection to ``out`` (a file, or ``-``)."""
+    items = expand_inputs(inputs, recursive=recursive)
+    if not items:
+        raise PosekitError(f"No input images found in {', '.join(map(str, inputs))}.")
+    stream, close = _open_output(out, force)
+    try:
+        return _drive(
+            items,
+            config,
+            RecordWriter(stream, fmt),
+            workers=workers or os.cpu_count() or 1,
+            every=every,
+            annotate_dir=None,
+            quiet=quiet,
+            warn=warn,
+        )
+    finally:
+        if close:
+            stream.close()
+
+
+def annotate_files(
+    *,
+    inputs: Sequence[str | Path],
+    out_dir: str | Path,
+    config: DetectorConfig,
+    workers: int | None = None,
+    every: int = 1,
+    recursive: bool = False,
+    force: bool = False,
+    quiet: bool = False,
+    warn: Callable[[str], None] = _warn_stderr,
+) -> BatchSummary:
+    """``posekit annotate``: annotated images under ``out_dir`` and ``out_dir/poses.jsonl``."""
+    items = expand_inputs(inputs, recursive=recursive)
+    if not items:
+        raise PosekitError(f"No input images found in {', '.join(map(str, inputs))}.")
+    directory = Path(out_dir)
+    records = directory / "poses.jsonl"
+    if records.exists() and not force:
+        raise PosekitError(f"{records}: already exists; pass --force to overwrite it.")
+    directory.mkdir(parents=True, exist_ok=True)
+    with records.open("w", encoding="utf-8") as stream:
+        return _drive(
+            items,
+            config,
+            RecordWriter(stream, "jsonl"),
+            workers=workers or os.cpu_count() or 1,
+            every=every,
+            annotate_dir=directory,
+            quiet=quiet,
+            warn=warn,
+        )

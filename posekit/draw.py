@@ -1,0 +1,98 @@
+"""Annotation of images: outlines, ids, corner 0, frame axes and a short pose label."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from posekit.camera import Camera
+from posekit.detection import Detection
+from posekit.transform import Transform
+
+__all__ = ["AXIS_COLORS_BGR", "annotate", "axis_endpoints", "draw_axes"]
+
+#: x red, y green, z blue (OpenCV's drawFrameAxes colours), in BGR.
+AXIS_COLORS_BGR = ((0, 0, 255), (0, 255, 0), (255, 0, 0))
+_OUTLINE = (0, 255, 255)
+_CORNER0 = (255, 0, 255)
+
+
+def _scale(image: npt.NDArray[np.uint8]) -> tuple[int, float]:
+    """Line thickness and font scale that stay readable at any image size."""
+    side = min(image.shape[:2])
+    return max(1, round(side / 400)), max(0.35, side / 1100)
+
+
+def axis_endpoints(tag2cam: Transform, camera: Camera, length: float) -> npt.NDArray[np.float64]:
+    """Pixels of the frame origin and the ends of its x, y, z axes, shape (4, 2)."""
+    points = np.array([[0.0, 0, 0], [length, 0, 0], [0, length, 0], [0, 0, length]])
+    return camera.project(tag2cam.apply(points))
+
+
+def draw_axes(
+    image: npt.NDArray[np.uint8],
+    tag2cam: Transform,
+    camera: Camera,
+    length: float,
+    thickness: int,
+) -> None:
+    """Draw a frame's axes in place: ``cv2.drawFrameAxes`` for pinhole cameras, the same
+    drawing through the fisheye projection otherwise."""
+    if camera.model == "pinhole":
+        cv2.drawFrameAxes(image, camera.K, camera.dist, tag2cam.rvec, tag2cam.t, length, thickness)
+        return
+    ends = axis_endpoints(tag2cam, camera, length)
+    origin = tuple(round(v) for v in ends[0])
+    for end, color in zip(ends[1:], AXIS_COLORS_BGR, strict=True):
+        cv2.line(image, origin, tuple(round(v) for v in end), color, thickness, cv2.LINE_AA)
+
+
+def annotate(
+    image: npt.NDArray[np.uint8], detections: list[Detection], camera: Camera | None = None
+) -> npt.NDArray[np.uint8]:
+    """A BGR copy of ``image`` with every detection drawn.
+
+    Tag outlines, a dot on corner 0 (the printed top-left), the id, and where a pose is known
+    the tag's axes (length tag size / 2) and a label with the distance and theta/phi/psi.
+    """
+    if image.ndim == 2:
+        canvas = np.asarray(cv2.cvtColor(image, cv2.COLOR_GRAY2BGR), dtype=np.uint8)
+    elif image.shape[2] == 4:
+        canvas = np.asarray(cv2.cvtColor(image, cv2.COLOR_BGRA2BGR), dtype=np.uint8)
+    else:
+        canvas = image.copy()
+    thickness, font = _scale(canvas)
+    for det in detections:
+        quad = np.round(det.corners * 16).astype(np.int32).reshape(-1, 1, 2)
+        cv2.polylines(canvas, [quad], True, _OUTLINE, thickness, cv2.LINE_AA, shift=4)
+        c0 = tuple(round(v) for v in det.corners[0])
+        cv2.circle(canvas, c0, 2 * thickness + 1, _CORNER0, -1, cv2.LINE_AA)
+        label = f"{det.id}"
+        if det.pose is not None and camera is not None:
+            draw_axes(canvas, det.pose.tag2cam, camera, det.pose.tag_size / 2.0, thickness)
+            theta, phi, psi = det.pose.orientation.as_angles(degrees=True)
+            label += f" {det.pose.distance:.2f}m th{theta:.0f} ph{phi:.0f} ps{psi:.0f}"
+        top = det.corners[:, 1].min()
+        org = (int(det.corners[:, 0].min()), int(max(12 * font, top - 4 * thickness)))
+        cv2.putText(
+            canvas,
+            label,
+            org,
+            cv2.FONT_HERSHEY_SIMPLEX,
+            font,
+            (0, 0, 0),
+            thickness + 2,
+            cv2.LINE_AA,
+        )
+        cv2.putText(
+            canvas,
+            label,
+            org,
+            cv2.FONT_HERSHEY_SIMPLEX,
+            font,
+            (255, 255, 255),
+            thickness,
+            cv2.LINE_AA,
+        )
+    return canvas

@@ -1,0 +1,148 @@
+"""The versioned record schema of ``posekit detect`` and ``annotate`` (``docs/output.md``)."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from collections.abc import Iterable, Iterator
+from typing import Any, TextIO
+
+import numpy as np
+
+from posekit.detection import Detection
+
+__all__ = ["CSV_COLUMNS", "SCHEMA", "RecordWriter", "detection_record", "flatten_record"]
+
+#: Name and version of the record schema; bumped on any incompatible change.
+SCHEMA = "posekit.detection/1"
+
+
+def _round(values: Any, digits: int = 9) -> Any:
+    return np.round(np.asarray(values, dtype=np.float64), digits).tolist()
+
+
+def detection_record(image: str, frame: int | None, det: Detection) -> dict[str, Any]:
+    """One JSON-ready record for one detection."""
+    record: dict[str, Any] = {
+        "schema": SCHEMA,
+        "image": image,
+        "frame": frame,
+        "family": det.family,
+        "id": det.id,
+        "corners": _round(det.corners, 6),
+        "center": _round(det.center, 6),
+        "hamming": det.hamming,
+        "decision_margin": None if np.isnan(det.decision_margin) else det.decision_margin,
+        "refined": det.refined,
+        "tag_size": None,
+        "pose": None,
+    }
+    pose = det.pose
+    if pose is not None:
+        theta, phi, psi = pose.orientation.as_angles(degrees=True)
+        cam = pose.camera_orientation
+        c_theta, c_phi, c_psi = cam.as_angles(degrees=True)
+        record["tag_size"] = pose.tag_size
+        record["pose"] = {
+            "tag2cam": {
+                "R": _round(pose.tag2cam.R, 12),
+                "t": _round(pose.tag2cam.t, 9),
+                "rvec": _round(pose.tag2cam.rvec, 12),
+                "quat_xyzw": _round(pose.tag2cam.quat, 12),
+            },
+            "abdfgh": _round(pose.orientation.abdfgh, 12),
+            "theta_deg": float(theta),
+            "phi_deg": float(phi),
+            "psi_deg": float(psi),
+            "distance": pose.distance,
+            "reprojection_error_px": pose.reprojection_error,
+            "ambiguity": pose.ambiguity,
+            "pnp_agreement_deg": pose.pnp_agreement_deg,
+            "camera_in_tag": {
+                "position": _round(pose.cam2tag.t, 9),
+                "abdfgh": _round(cam.abdfgh, 12),
+                "theta_deg": float(c_theta),
+                "phi_deg": float(c_phi),
+                "psi_deg": float(c_psi),
+            },
+        }
+    return record
+
+
+CSV_COLUMNS = (
+    ["schema", "image", "frame", "family", "id"]
+    + [f"c{i}{axis}" for i in range(4) for axis in "xy"]
+    + ["center_x", "center_y", "hamming", "decision_margin", "refined", "tag_size"]
+    + [f"R{i}{j}" for i in range(3) for j in range(3)]
+    + ["tx", "ty", "tz", "rvec_x", "rvec_y", "rvec_z", "qx", "qy", "qz", "qw"]
+    + ["a", "b", "d", "f", "g", "h", "theta_deg", "phi_deg", "psi_deg"]
+    + ["distance", "reprojection_error_px", "ambiguity", "pnp_agreement_deg"]
+    + ["cam_x", "cam_y", "cam_z", "cam_theta_deg", "cam_phi_deg", "cam_psi_deg"]
+)
+
+
+def flatten_record(record: dict[str, Any]) -> dict[str, Any]:
+    """The CSV row of a record (empty cells where there is no pose)."""
+    row: dict[str, Any] = {k: record.get(k) for k in ("schema", "image", "frame", "family", "id")}
+    for i, (x, y) in enumerate(record["corners"]):
+        row[f"c{i}x"], row[f"c{i}y"] = x, y
+    row["center_x"], row["center_y"] = record["center"]
+    for key in ("hamming", "decision_margin", "refined", "tag_size"):
+        row[key] = record.get(key)
+    pose = record.get("pose")
+    if pose:
+        t2c = pose["tag2cam"]
+        for i in range(3):
+            for j in range(3):
+                row[f"R{i}{j}"] = t2c["R"][i][j]
+        row["tx"], row["ty"], row["tz"] = t2c["t"]
+        row["rvec_x"], row["rvec_y"], row["rvec_z"] = t2c["rvec"]
+        row["qx"], row["qy"], row["qz"], row["qw"] = t2c["quat_xyzw"]
+        for key, value in zip("abdfgh", pose["abdfgh"], strict=True):
+            row[key] = value
+        for key in (
+            "theta_deg",
+            "phi_deg",
+            "psi_deg",
+            "distance",
+            "reprojection_error_px",
+            "ambiguity",
+            "pnp_agreement_deg",
+        ):
+            row[key] = pose[key]
+        cam = pose["camera_in_tag"]
+        row["cam_x"], row["cam_y"], row["cam_z"] = cam["position"]
+        for key in ("theta_deg", "phi_deg", "psi_deg"):
+            row[f"cam_{key}"] = cam[key]
+    return {c: ("" if row.get(c) is None else row[c]) for c in CSV_COLUMNS}
+
+
+class RecordWriter:
+    """Write records as JSON Lines or CSV (with a header) to a text stream."""
+
+    def __init__(self, stream: TextIO, fmt: str = "jsonl") -> None:
+        if fmt not in ("jsonl", "csv"):
+            raise ValueError(f"Expected format 'jsonl' or 'csv', got {fmt!r}.")
+        self.stream = stream
+        self.format = fmt
+        self.count = 0
+        self._csv: csv.DictWriter[str] | None = None
+        if fmt == "csv":
+            self._csv = csv.DictWriter(stream, fieldnames=CSV_COLUMNS, lineterminator="\n")
+            self._csv.writeheader()
+
+    def write(self, records: Iterable[dict[str, Any]]) -> None:
+        for record in records:
+            if self._csv is not None:
+                self._csv.writerow(flatten_record(record))
+            else:
+                self.stream.write(json.dumps(record, separators=(",", ":")) + "\n")
+            self.count += 1
+
+
+def read_jsonl(stream: io.TextIOBase | TextIO) -> Iterator[dict[str, Any]]:
+    """Records back from a JSON Lines stream."""
+    for line in stream:
+        if line.strip():
+            yield json.loads(line)
