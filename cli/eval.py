@@ -25,7 +25,8 @@ def add_parser(commands: Any) -> None:
         "--backend",
         action="append",
         choices=("apriltag", "aruco"),
-        help="backend(s) to compare (repeatable; default apriltag)",
+        help="backend(s) to compare side by side (repeatable; default apriltag, or aruco "
+        "for ArUco dictionaries)",
     )
     parser.add_argument(
         "--report", metavar="REPORT_DIR", help="also write report.json and plots there"
@@ -34,8 +35,6 @@ def add_parser(commands: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    report = evaluate_dataset(
-        folder=args.folder, backends=tuple(args.backend or ("apriltag",)), report_dir=args.report
-    )
+    report = evaluate_dataset(folder=args.folder, backends=args.backend, report_dir=args.report)
     print(format_report(report))
     return 0

@@ -15,7 +15,7 @@ from data_synth.render import TagTruth, render_scene
 from data_synth.spec import SceneSpec
 from posekit.errors import PosekitError
 
-__all__ = ["TruthImage", "read_truth", "write_dataset"]
+__all__ = ["TruthImage", "dataset_specs", "read_truth", "write_dataset"]
 
 
 @dataclass(frozen=True)
@@ -28,25 +28,33 @@ class TruthImage:
     camera: dict[str, Any]
 
 
+def dataset_specs(preset: str, scenes: int, seed: int = 0) -> list[SceneSpec]:
+    """The scenes ``posekit synth`` renders for (preset, scenes, seed).
+
+    All scenes of a preset share one camera (the first scene's), so that one ``camera.yaml``
+    describes the folder.
+    """
+    get_preset(preset)
+    if scenes < 1:
+        raise PosekitError(f"Expected --scenes to be at least 1, got {scenes}.")
+    specs = make_scenes(preset, scenes, seed)
+    shared = _camera_dict(specs[0].camera)
+    return [SceneSpec.from_dict({**_spec_dict(s), "camera": shared}) for s in specs]
+
+
 def write_dataset(
     *, out: str | Path, preset: str, scenes: int, seed: int = 0, force: bool = False
 ) -> Path:
     """Render ``scenes`` scenes of ``preset`` into ``out``; return the truth file's path.
 
-    All scenes of a preset share one camera (the first scene's), so that one ``camera.yaml``
-    describes the folder. Deterministic: one seed gives byte-identical files.
+    The scenes are :func:`dataset_specs`'s. Deterministic: one seed gives byte-identical files.
     """
-    get_preset(preset)
-    if scenes < 1:
-        raise PosekitError(f"Expected --scenes to be at least 1, got {scenes}.")
+    specs = dataset_specs(preset, scenes, seed)
     folder = Path(out)
     truth_path = folder / "truth.jsonl"
     if truth_path.exists() and not force:
         raise PosekitError(f"{truth_path}: already exists; pass --force to overwrite it.")
     (folder / "images").mkdir(parents=True, exist_ok=True)
-    specs = make_scenes(preset, scenes, seed)
-    shared = specs[0].camera
-    specs = [SceneSpec.from_dict({**_spec_dict(s), "camera": _camera_dict(shared)}) for s in specs]
     specs[0].camera_model().to_file(folder / "camera.yaml")
     lines = []
     for i, spec in enumerate(specs):

@@ -7,11 +7,23 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from data_synth.render import TagTruth
+from data_synth.render import TagTruth, render_scene
+from data_synth.spec import SceneSpec
+from posekit.camera import Camera
+from posekit.detect import Detector
 from posekit.detection import Detection
+from posekit.families import get_family
 from posekit.orientation import angle_between
 
-__all__ = ["Match", "Summary", "match_detections", "summarize"]
+__all__ = [
+    "Match",
+    "Summary",
+    "default_backend",
+    "detector_for",
+    "evaluate_scenes",
+    "match_detections",
+    "summarize",
+]
 
 
 @dataclass(frozen=True)
@@ -152,3 +164,44 @@ def summarize(
         flips=sum(m.flipped for m in found),
         agreement_max=max(agreement) if agreement else float("nan"),
     )
+
+
+def default_backend(truths: Sequence[TagTruth]) -> str:
+    """``apriltag``, or ``aruco`` when a family is one the AprilTag library does not decode."""
+    names = {t.family for t in truths}
+    return "apriltag" if all(get_family(n).apriltag is not None for n in names) else "aruco"
+
+
+def detector_for(
+    truths: Sequence[TagTruth], camera: Camera, backend: str | None = None, **options: object
+) -> Detector:
+    """The detector ``posekit eval`` runs: the truth's families and sizes, posekit defaults."""
+    sizes = {(t.family, t.id): t.size for t in truths}
+    families = sorted({t.family for t in truths}) or ["tag36h11"]
+    return Detector(
+        families,
+        backend=backend or default_backend(truths),
+        camera=camera,
+        tag_size=next(iter(sizes.values()), None),
+        tag_sizes=sizes,
+        **options,
+    )
+
+
+def evaluate_scenes(
+    specs: Sequence[SceneSpec], backend: str | None = None, **options: object
+) -> tuple[Summary, list[Match]]:
+    """Render scenes in memory, run the pipeline, compare with the truth (no files).
+
+    The scenes must share one camera (as :func:`data_synth.dataset.dataset_specs` makes them).
+    """
+    rendered = [render_scene(spec) for spec in specs]
+    truths = [t for _image, scene_truth in rendered for t in scene_truth]
+    detector = detector_for(truths, specs[0].camera_model(), backend, **options)
+    matches: list[Match] = []
+    false_positives = 0
+    for image, scene_truth in rendered:
+        found, extra = match_detections(detector.detect(image), scene_truth)
+        matches.extend(found)
+        false_positives += len(extra)
+    return summarize(matches, false_positives), matches

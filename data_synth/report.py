@@ -13,9 +13,15 @@ from typing import Any
 import numpy as np
 
 from data_synth.dataset import read_truth
-from data_synth.evaluate import Match, Summary, match_detections, summarize
+from data_synth.evaluate import (
+    Match,
+    Summary,
+    default_backend,
+    detector_for,
+    match_detections,
+    summarize,
+)
 from posekit.camera import Camera
-from posekit.detect import Detector
 from posekit.errors import PosekitError
 from posekit.image import load_image
 
@@ -48,12 +54,19 @@ def _bins(matches: list[Match], key: str, edges: Sequence[float]) -> dict[str, S
 def evaluate_dataset(
     *,
     folder: str | Path,
-    backends: Sequence[str] = ("apriltag",),
+    backends: Sequence[str] | None = None,
     report_dir: str | Path | None = None,
 ) -> EvalReport:
-    """Detect in every image of a ``posekit synth`` folder and compare with ``truth.jsonl``."""
+    """Detect in every image of a ``posekit synth`` folder and compare with ``truth.jsonl``.
+
+    ``backends`` defaults to ``apriltag``, or ``aruco`` when a family of the truth is one the
+    AprilTag library does not decode (OpenCV's ArUco dictionaries).
+    """
     root = Path(folder)
     truth = read_truth(root)
+    all_truths = [t for entry in truth for t in entry.tags]
+    if not backends:
+        backends = (default_backend(all_truths),)
     camera_file = root / "camera.yaml"
     if not camera_file.is_file():
         raise PosekitError(f"{camera_file}: no such file; is {root} a posekit synth folder?")
@@ -61,18 +74,11 @@ def evaluate_dataset(
     report = EvalReport(str(root))
     images = [(entry, load_image(root / entry.image)) for entry in truth]
     for backend in backends:
-        sizes = {(t.family, t.id): t.size for entry in truth for t in entry.tags}
-        families = sorted({t.family for entry in truth for t in entry.tags}) or ["tag36h11"]
-        detector = Detector(
-            families,
-            backend=backend,
-            camera=camera,
-            tag_size=next(iter(sizes.values()), 0.16),
-            tag_sizes=sizes,
-        )
+        detector = detector_for(all_truths, camera, backend)
         matches: list[Match] = []
         false_positives = 0
         per_preset: dict[str, list[Match]] = {}
+        preset_fps: dict[str, int] = {}
         start = time.perf_counter()
         outputs = [detector.detect(image) for _entry, image in images]
         seconds = time.perf_counter() - start
@@ -81,11 +87,12 @@ def evaluate_dataset(
             matches.extend(found)
             false_positives += len(fps)
             per_preset.setdefault(entry.preset, []).extend(found)
+            preset_fps[entry.preset] = preset_fps.get(entry.preset, 0) + len(fps)
         overall = summarize(matches, false_positives)
         overall.extra["images_per_second"] = len(images) / seconds if seconds > 0 else float("nan")
         report.backends[backend] = {
             "overall": overall.as_dict(),
-            "presets": {k: summarize(v).as_dict() for k, v in per_preset.items()},
+            "presets": {k: summarize(v, preset_fps[k]).as_dict() for k, v in per_preset.items()},
             "distance_m": {
                 k: s.as_dict() for k, s in _bins(matches, "distance", DISTANCE_BINS).items()
             },

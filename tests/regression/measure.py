@@ -1,0 +1,66 @@
+"""The regression suite's measurements, shared by its tests and by a printout for thresholds.
+
+``python -m tests.regression.measure [PRESET...]`` prints each preset's figures in the form of
+``thresholds.toml``, to read when a change improves accuracy and the thresholds are tightened.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+from data_synth.dataset import dataset_specs
+from data_synth.evaluate import Match, Summary, evaluate_scenes
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib  # type: ignore[no-redef]
+
+THRESHOLDS = Path(__file__).with_name("thresholds.toml")
+
+#: thresholds.toml key -> (Summary attribute, "max" or "min").
+CHECKS = {
+    "recall_min": ("recall", "min"),
+    "false_positives_max": ("false_positives", "max"),
+    "corner_median_px_max": ("corner_median", "max"),
+    "corner_p95_px_max": ("corner_p95", "max"),
+    "rotation_median_deg_max": ("rotation_median", "max"),
+    "rotation_p95_deg_max": ("rotation_p95", "max"),
+    "range_median_pct_max": ("range_median", "max"),
+    "range_p95_pct_max": ("range_p95", "max"),
+    "flips_max": ("flips", "max"),
+}
+
+
+def load_thresholds() -> dict[str, dict[str, Any]]:
+    with THRESHOLDS.open("rb") as file:
+        table: dict[str, dict[str, Any]] = tomllib.load(file)["preset"]
+    return table
+
+
+@cache
+def measure(preset: str, scenes: int, seed: int) -> tuple[Summary, tuple[Match, ...]]:
+    """posekit's default pipeline on the seeded scenes ``posekit synth`` would write."""
+    summary, matches = evaluate_scenes(dataset_specs(preset, scenes, seed))
+    return summary, tuple(matches)
+
+
+def main(names: list[str]) -> None:
+    table = load_thresholds()
+    for name in names or list(table):
+        entry = table[name]
+        start = time.perf_counter()
+        summary, _ = measure(name, entry["scenes"], entry["seed"])
+        print(f"[preset.{name}]  # measured, {time.perf_counter() - start:.1f} s")
+        print(f"scenes = {entry['scenes']}\nseed = {entry['seed']}\ntags = {summary.tags}")
+        for key, (attribute, _) in CHECKS.items():
+            print(f"# {key} measured {getattr(summary, attribute):.5g}")
+        print(f"# pnp agreement max {summary.agreement_max:.3g} deg\n")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,70 @@
+"""The synthetic-data regression suite: posekit against rendered ground truth, per preset.
+
+Every preset of ``data_synth`` is rendered from a seed at test time (no committed images) and
+run through the pipeline ``posekit eval`` runs. Its recall and errors must stay within
+``thresholds.toml``; see that file for how thresholds are set and tightened.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from data_synth.presets import PRESETS
+from posekit import Orientation
+from posekit.orientation import angle_between
+from tests.regression.measure import CHECKS, load_thresholds, measure
+
+THRESHOLDS = load_thresholds()
+
+
+def _measured(preset: str):  # type: ignore[no-untyped-def]
+    entry = THRESHOLDS[preset]
+    return measure(preset, entry["scenes"], entry["seed"])
+
+
+def test_every_preset_has_thresholds() -> None:
+    assert set(THRESHOLDS) == set(PRESETS)
+    for name, entry in THRESHOLDS.items():
+        assert set(CHECKS) <= set(entry), f"{name} lacks {set(CHECKS) - set(entry)}"
+
+
+@pytest.mark.parametrize("preset", sorted(THRESHOLDS))
+def test_truth_abdfgh_reproduce_truth_rotation(preset: str) -> None:
+    _, matches = _measured(preset)
+    truths = [m.truth for m in matches]
+    assert truths
+    nose = np.array([t.nose for t in truths])
+    side = np.array([t.side for t in truths])
+    R_truth = np.array([t.R for t in truths])
+    from_points = Orientation.from_points(nose, side)
+    np.testing.assert_allclose(from_points.as_matrix(), R_truth, rtol=0, atol=1e-12)
+    stored = Orientation.from_abdfgh(np.array([t.abdfgh for t in truths]))
+    np.testing.assert_allclose(stored.as_matrix(), R_truth, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("preset", sorted(THRESHOLDS))
+def test_pipeline_abdfgh_agree_with_solvepnp(preset: str) -> None:
+    _, matches = _measured(preset)
+    poses = [m.detection.pose for m in matches if m.detection is not None]
+    assert poses and all(p is not None for p in poses)
+    for pose in poses:
+        assert pose is not None
+        assert pose.pnp_agreement_deg < 1e-9
+        # Recomputed here from the pose, not taken from the pipeline's own figure.
+        redo = np.degrees(angle_between(pose.orientation.as_matrix(), pose.tag2cam.R))
+        assert redo < 1e-9
+
+
+@pytest.mark.parametrize("preset", sorted(THRESHOLDS))
+def test_accuracy_within_thresholds(preset: str) -> None:
+    summary, _ = _measured(preset)
+    entry = THRESHOLDS[preset]
+    failures = []
+    for key, (attribute, kind) in CHECKS.items():
+        value = getattr(summary, attribute)
+        limit = entry[key]
+        ok = value >= limit if kind == "min" else value <= limit
+        if not (ok and np.isfinite(value)):
+            failures.append(f"{key}: measured {value:.5g}, threshold {limit}")
+    assert not failures, f"preset {preset}: " + "; ".join(failures)

@@ -1,0 +1,206 @@
+"""data_synth: exact ground truth, determinism, presets, and the synth/eval commands."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from data_synth.dataset import dataset_specs, read_truth, write_dataset
+from data_synth.evaluate import evaluate_scenes
+from data_synth.presets import PRESETS, make_scene
+from data_synth.render import render_scene
+from data_synth.spec import CameraSpec, SceneSpec, TagSpec
+from posekit.errors import PosekitError
+
+FACING = ((1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0))  # tag up = image up
+
+
+def posekit_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "posekit_cli", *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=300,
+    )
+
+
+def test_rendered_edges_lie_on_the_truth_corners() -> None:
+    """An independent sub-pixel fit of the black square's four sides against the truth.
+
+    With a flat background, no blur or noise, the dark fraction summed across an edge is the
+    dark length inside those pixels (pixel j covers [j - 0.5, j + 0.5]): the edge position
+    follows exactly, to the 8-bit quantisation. Half a texel of slip would show as 0.5 px.
+    """
+    tag = TagSpec("tag36h11", 3, 0.16, FACING, (0.01234, -0.00711, 1.0))
+    spec = SceneSpec(640, 480, CameraSpec(900.0, 900.0, 319.5, 239.5), (tag,), background="flat")
+    image, (truth,) = render_scene(spec)
+    dark = (spec.white - image.astype(np.float64)) / (spec.white - spec.black)
+    c = truth.corners
+    left, right, top, bottom = c[0, 0], c[1, 0], c[0, 1], c[3, 1]
+    assert np.allclose([c[3, 0], c[2, 0], c[1, 1], c[2, 1]], [left, right, top, bottom])
+    cell = (right - left) / 8
+    inner = np.arange(int(np.ceil(top + 2 * cell)), int(np.floor(bottom - 2 * cell)))
+    across = np.arange(int(np.ceil(left + 2 * cell)), int(np.floor(right - 2 * cell)))
+
+    def rising(profile: np.ndarray, edge: float) -> np.ndarray:
+        """Edge position from white (before) to black (after) along increasing coordinate."""
+        lo, hi = int(np.floor(edge)) - 2, int(np.floor(edge + cell / 2))
+        return hi + 0.5 - profile[..., lo : hi + 1].sum(-1)
+
+    def falling(profile: np.ndarray, edge: float) -> np.ndarray:
+        lo, hi = int(np.ceil(edge - cell / 2)), int(np.ceil(edge)) + 2
+        return lo - 0.5 + profile[..., lo : hi + 1].sum(-1)
+
+    found = {
+        "left": rising(dark[inner], left) - left,
+        "right": falling(dark[inner], right) - right,
+        "top": rising(dark[:, across].T, top) - top,
+        "bottom": falling(dark[:, across].T, bottom) - bottom,
+    }
+    for side, error in found.items():
+        assert np.abs(error).max() < 0.005, f"{side} edge off by {np.abs(error).max():.4f} px"
+    # Corners lie on pixel edges in general, not on pixel centres: not integer-aligned here.
+    assert np.abs(c - np.round(c)).max() > 0.05
+
+
+def test_truth_carries_corners_in_posekit_order_and_the_points() -> None:
+    tag = TagSpec("tag36h11", 3, 0.16, FACING, (0.0, 0.0, 1.0))
+    spec = SceneSpec(640, 480, CameraSpec(900.0, 900.0, 319.5, 239.5), (tag,), background="flat")
+    _, (truth,) = render_scene(spec)
+    top_left, top_right, bottom_right, bottom_left = truth.corners
+    assert top_left[0] < top_right[0] and top_left[1] < bottom_left[1]
+    np.testing.assert_allclose(bottom_right, [top_right[0], bottom_left[1]])
+    np.testing.assert_allclose(truth.nose, [0.08, 0.0, 0.0], atol=1e-15)
+    np.testing.assert_allclose(truth.side, [0.0, -0.08, 0.0], atol=1e-15)
+    assert truth.visible_fraction == 1.0
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+def test_synth_is_deterministic_for_a_seed(preset: str, tmp_path: Path) -> None:
+    for run in ("one", "two"):
+        write_dataset(out=tmp_path / run, preset=preset, scenes=1, seed=5)
+    files = sorted(p.relative_to(tmp_path / "one") for p in (tmp_path / "one").rglob("*.*"))
+    assert len(files) == 3  # camera.yaml, truth.jsonl, one image
+    for name in files:
+        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes()
+    other, _ = render_scene(make_scene(preset, 6))
+    first, _ = render_scene(make_scene(preset, 5))
+    assert not np.array_equal(first, other)
+
+
+def test_scene_spec_round_trips_through_json() -> None:
+    spec = make_scene("occluded", 3)
+    again = SceneSpec.from_dict(json.loads(spec.to_json()))
+    assert again == spec
+    assert np.array_equal(render_scene(again)[0], render_scene(spec)[0])
+
+
+def test_presets_span_what_they_promise() -> None:
+    def tags(preset: str, n: int = 6) -> list:
+        return [t for i in range(n) for t in render_scene(make_scene(preset, i))[1]]
+
+    far = tags("far")
+    sides = [np.linalg.norm(t.corners[1] - t.corners[0]) for t in far]
+    assert min(sides) < 25 and max(sides) < 60
+    assert all(len(render_scene(make_scene("crowded", i))[1]) >= 30 for i in range(2))
+    for t in tags("oblique", 4):
+        to_camera = -t.t / np.linalg.norm(t.t)
+        tilt = np.degrees(np.arccos(t.R[:, 2] @ to_camera))
+        assert 59.0 < tilt < 81.0
+    assert make_scene("fisheye", 0).camera.model == "fisheye"
+    assert any(t.visible_fraction < 1.0 for t in tags("occluded"))
+
+
+def test_synth_then_eval_report_matches_the_library(tmp_path: Path) -> None:
+    data, report = tmp_path / "data", tmp_path / "report"
+    made = posekit_cli(
+        "synth", "--out", str(data), "--preset", "standard", "--scenes", "4", "--seed", "3"
+    )
+    assert made.returncode == 0, made.stderr
+    assert sorted(p.name for p in data.iterdir()) == ["camera.yaml", "images", "truth.jsonl"]
+    evaluated = posekit_cli("eval", str(data), "--report", str(report))
+    assert evaluated.returncode == 0, evaluated.stderr
+    assert "apriltag  all" in evaluated.stdout and "tilt 0-20 deg" in evaluated.stdout
+    written = json.loads((report / "report.json").read_text())["backends"]["apriltag"]
+    for plot in ("rotation_vs_distance.png", "rotation_vs_tilt.png", "rotation_histogram.png"):
+        assert (report / plot).stat().st_size > 1000
+    # The same scenes through the library, in memory: the figures must be the report's.
+    summary, _ = evaluate_scenes(dataset_specs("standard", 4, 3))
+    expected = summary.as_dict()
+    for key in ("tags", "detected", "false_positives", "flips"):
+        assert written["overall"][key] == expected[key], key
+    for key in (
+        "recall",
+        "corner_median_px",
+        "corner_p95_px",
+        "rotation_median_deg",
+        "range_median_pct",
+        "range_p95_pct",
+    ):
+        assert written["overall"][key] == pytest.approx(expected[key], rel=1e-12), key
+    assert written["overall"]["pnp_agreement_max_deg"] < 1e-9
+    assert len(read_truth(data)) == 4
+
+
+def test_eval_compares_backends_side_by_side(tmp_path: Path) -> None:
+    write_dataset(out=tmp_path, preset="easy", scenes=2, seed=1)
+    done = posekit_cli("eval", str(tmp_path), "--backend", "apriltag", "--backend", "aruco")
+    assert done.returncode == 0, done.stderr
+    assert "apriltag  all" in done.stdout and "aruco     all" in done.stdout
+
+
+def _one_line_error(done: subprocess.CompletedProcess[str]) -> str:
+    assert done.returncode == 2
+    assert "Traceback" not in done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1, done.stderr
+    return lines[0]
+
+
+def test_unknown_preset_is_a_one_line_error(tmp_path: Path) -> None:
+    line = _one_line_error(posekit_cli("synth", "--out", str(tmp_path), "--preset", "nope"))
+    assert "preset" in line and "'nope'" in line and "easy" in line
+
+
+def test_folder_without_truth_is_a_one_line_error(tmp_path: Path) -> None:
+    line = _one_line_error(posekit_cli("eval", str(tmp_path)))
+    assert str(tmp_path / "truth.jsonl") in line
+
+
+@pytest.mark.parametrize(
+    ("line", "reason"),
+    [
+        ("{not json", "not valid JSON"),
+        ('{"image": "images/a.png"}', "expected an object with 'image' and 'tags'"),
+        ('{"image": "images/a.png", "tags": [{"family": "tag36h11"}]}', "a tag does not parse"),
+    ],
+)
+def test_truth_line_that_does_not_parse_names_file_and_line(
+    tmp_path: Path, line: str, reason: str
+) -> None:
+    write_dataset(out=tmp_path, preset="easy", scenes=2, seed=1)
+    truth = tmp_path / "truth.jsonl"
+    good = truth.read_text().splitlines()
+    truth.write_text("\n".join([good[0], line, good[1]]) + "\n")
+    with pytest.raises(PosekitError, match=f"truth.jsonl:2: {reason}"):
+        read_truth(tmp_path)
+    message = _one_line_error(posekit_cli("eval", str(tmp_path)))
+    assert f"{truth}:2: {reason}" in message
+
+
+def test_existing_dataset_is_not_overwritten_without_force(tmp_path: Path) -> None:
+    write_dataset(out=tmp_path, preset="easy", scenes=1, seed=1)
+    line = _one_line_error(posekit_cli("synth", "--out", str(tmp_path), "--preset", "easy"))
+    assert "--force" in line
+    assert (
+        posekit_cli(
+            "synth", "--out", str(tmp_path), "--preset", "easy", "--scenes", "1", "--force"
+        ).returncode
+        == 0
+    )
