@@ -155,10 +155,14 @@ def _process(unit: _Unit) -> UnitResult:
             if not cv2.imwrite(str(target), drawn):
                 raise PosekitError(f"{target}: could not write the annotated image.")
         return UnitResult(unit.source, unit.frame, records)
-    except PosekitError as exc:
-        return UnitResult(unit.source, unit.frame, error=str(exc))
-    except (OSError, cv2.error) as exc:
-        return UnitResult(unit.source, unit.frame, error=f"{unit.source}: {exc}")
+    except (PosekitError, OSError, cv2.error) as exc:
+        return UnitResult(unit.source, unit.frame, error=_name_input(unit, str(exc)))
+
+
+def _name_input(unit: _Unit, message: str) -> str:
+    """The message, led by the input it concerns unless it already names it."""
+    where = unit.source if unit.frame is None else f"{unit.source} frame {unit.frame}"
+    return message if message.startswith(unit.source) else f"{where}: {message}"
 
 
 def _to8(image: npt.NDArray[Any]) -> npt.NDArray[np.uint8]:
@@ -219,6 +223,21 @@ def _units(items: Iterable[tuple[str, str]], every: int) -> Iterator[_Unit]:
             capture.release()
 
 
+def _worker_context() -> multiprocessing.context.BaseContext:
+    """How worker processes start: forked from a clean server that has imported posekit.
+
+    Not plain fork: a child forked after the parent used OpenCV's thread pool deadlocks in its
+    first OpenCV call (seen here, in ``cv2.setNumThreads``). Not spawn: each worker would
+    import numpy, scipy and OpenCV afresh, about a second per run. The fork server imports
+    posekit once and has run no OpenCV code, so forking from it is safe and quick.
+    """
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(["posekit.batch"])
+    return context
+
+
 def _process_or_fail(unit: _Unit) -> UnitResult:
     if unit.frame == -1:
         return UnitResult(unit.source, None, error=f"{unit.source}: not a readable video.")
@@ -249,11 +268,9 @@ def run_batch(
             _init_worker(config, out_dir)
             executor = InlineExecutor()
         else:
-            # spawn, not fork: a child forked after OpenCV started its thread pool deadlocks
-            # in its first OpenCV call (cv2.setNumThreads in _init_worker, seen here).
             executor = ProcessPoolExecutor(
                 max_workers=workers,
-                mp_context=multiprocessing.get_context("spawn"),
+                mp_context=_worker_context(),
                 initializer=_init_worker,
                 initargs=(config, out_dir),
             )

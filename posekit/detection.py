@@ -76,13 +76,16 @@ class Detection:
 
 def quad_center(corners: FloatArray) -> FloatArray:
     """Intersection of the diagonals of a quadrilateral ``(4, 2)``: the image of its centre."""
-    p0, p1, p2, p3 = (np.append(c, 1.0) for c in np.asarray(corners, dtype=np.float64))
-    point = np.cross(np.cross(p0, p2), np.cross(p1, p3))
-    if abs(point[2]) < 1e-12:
-        mean: FloatArray = np.asarray(corners, dtype=np.float64).mean(axis=0)
+    c = np.asarray(corners, dtype=np.float64).reshape(4, 2)
+    (x0, y0), (x1, y1), (x2, y2), (x3, y3) = c.tolist()
+    # Diagonal 0-2: p0 + u (p2 - p0); diagonal 1-3: p1 + v (p3 - p1).
+    ax, ay, bx, by = x2 - x0, y2 - y0, x3 - x1, y3 - y1
+    det = ax * by - ay * bx
+    if abs(det) < 1e-12 * max(1.0, ax * ax + ay * ay, bx * bx + by * by):
+        mean: FloatArray = c.mean(axis=0)
         return mean
-    center: FloatArray = point[:2] / point[2]
-    return center
+    u = ((x1 - x0) * by - (y1 - y0) * bx) / det
+    return np.array([x0 + u * ax, y0 + u * ay])
 
 
 class Backend(Protocol):

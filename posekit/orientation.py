@@ -22,6 +22,7 @@ their coordinates alone::
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from typing import Any
 
@@ -149,6 +150,30 @@ def _frame_from_points(nose: FloatArray, side: FloatArray) -> FloatArray:
                 full[block] = mask
                 raise InvalidInputError(message.format(where=where_text(full.reshape(shape))))
     return out.reshape((6,) + shape)
+
+
+def _frame_single(nose: FloatArray, side: FloatArray) -> FloatArray | None:
+    """``_frame_block`` for one pose in Python floats (the same operations in the same order,
+    so the same numbers), about 20x faster than the array path for a single pose.
+
+    Returns None where the array path must decide: the pole, or input it would refuse.
+    """
+    x, y, z = nose.tolist()
+    sx, sy, sz = side.tolist()
+    r2 = x * x + y * y
+    r_xy = math.sqrt(r2)
+    norm = math.sqrt(r2 + z * z)
+    if not (r_xy > POLE_TOLERANCE * norm and math.isfinite(norm)):
+        return None
+    a, b, d, f = x / r_xy, y / r_xy, r_xy / norm, z / norm
+    s_dy = sy * a - sx * b
+    s_dz = sz * d - (sx * a + sy * b) * f
+    s_yz2 = s_dy * s_dy + s_dz * s_dz
+    tolerance = (sx * sx + sy * sy + sz * sz) * (PARALLEL_TOLERANCE * PARALLEL_TOLERANCE)
+    if not (s_yz2 > tolerance and math.isfinite(s_yz2)):
+        return None
+    s_yz = math.sqrt(s_yz2)
+    return np.array([a, b, d, f, s_dy / s_yz, s_dz / s_yz])
 
 
 def _frame_block(
@@ -349,6 +374,10 @@ class Orientation:
                 f"Expected nose and side to broadcast, got shapes {nose_arr.shape} and "
                 f"{side_arr.shape}."
             ) from exc
+        if nose_arr.shape == side_arr.shape == (3,):
+            single = _frame_single(nose_arr, side_arr)
+            if single is not None:
+                return cls(single, _private=True)
         return cls(_frame_from_points(nose_arr, side_arr), _private=True)
 
     @classmethod

@@ -21,7 +21,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from scipy.special import ndtr
 
 from posekit.camera import Camera
 from posekit.validation import FloatArray
@@ -30,6 +29,7 @@ __all__ = ["EdgeFit", "refine_corners", "refine_quads"]
 
 _INV_SQRT_2PI = 1.0 / np.sqrt(2.0 * np.pi)
 _ITERATIONS = 6
+_TOLERANCE_PX = 2e-4  # stop when no line moves further over its band
 #: Smallest cell (pixels) whose sides are fitted: below it the band cannot avoid the data bits.
 MIN_CELL_PX = 3.5
 #: Largest corner move accepted from a fit (pixels): the detectors are better than this.
@@ -115,6 +115,22 @@ def _band(
     return coords, values, edge, 2.0 * tau[valid] - 1.0
 
 
+def _gauss_cdf(z: FloatArray) -> FloatArray:
+    """The standard normal CDF to within 1.8e-4 (the tanh form), 3x faster than ``ndtr``.
+
+    At a contrast of 200 grey levels the difference is under 0.04 of a level, far below image
+    noise; the model is symmetric, so the fitted edge position is not biased by it.
+    """
+    t = z * z
+    t *= 0.0356774081
+    t += 0.7978845608
+    t *= z
+    np.tanh(t, out=t)
+    t *= 0.5
+    t += 0.5
+    return t
+
+
 def _fit_edges(
     coords: FloatArray,
     values: FloatArray,
@@ -125,104 +141,87 @@ def _fit_edges(
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, npt.NDArray[np.bool_]]:
     """Batched damped Gauss-Newton fit of ``A(tau) + B(tau) Phi((n.x - rho) / s)`` for E edges.
 
-    Pixels are flat (P of them, ``edge`` telling whose they are, sorted). The levels vary
-    linearly along the edge (``A = A0 + A1 tau``, ``B = B0 + B1 tau``): a lighting gradient
-    would otherwise tilt the fitted line. ``normal`` points out of the tag. Returns normals
-    (E, 2), rho (E,), s (E,), B0 (E,) and which fits are usable.
+    Pixels come flat (P of them, ``edge`` telling whose they are, sorted) and are laid out
+    padded, one row per edge, so that every per-edge sum is a contiguous row sum and the normal
+    equations are one batched matrix product. The levels vary linearly along the edge
+    (``A = A0 + A1 tau``, ``B = B0 + B1 tau``): a lighting gradient would otherwise tilt the
+    fitted line. ``normal`` points out of the tag. Returns normals (E, 2), rho (E,), s (E,),
+    B0 (E,) and which fits are usable.
     """
     n_edges = len(rho)
     counts = np.bincount(edge, minlength=n_edges)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    nonempty = counts > 0
+    width = max(1, int(counts.max(initial=0)))
+    slot = np.arange(len(edge)) - starts[edge]
 
-    def per_edge(x: FloatArray) -> FloatArray:
-        """Sum over each edge's pixels (P, ...) -> (E, ...); empty edges give 0."""
-        out = np.zeros((n_edges,) + x.shape[1:])
-        if len(x):
-            out[nonempty] = np.add.reduceat(x, starts[nonempty], axis=0)
+    def pad(x: FloatArray) -> FloatArray:
+        out = np.zeros((n_edges, width))
+        out[edge, slot] = x
         return out
 
+    mask = pad(np.ones(len(edge)))
+    values_p, tau_p = pad(values), pad(tau)
     # Work about each band's mean point: better conditioned; rho is moved back at the end.
-    origin = per_edge(coords) / np.maximum(counts, 1)[:, None]
-    cx = coords[:, 0] - origin[edge, 0]
-    cy = coords[:, 1] - origin[edge, 1]
+    safe_counts = np.maximum(counts, 1)
+    origin = np.stack([pad(coords[:, 0]).sum(1), pad(coords[:, 1]).sum(1)], -1)
+    origin /= safe_counts[:, None]
+    cx = pad(coords[:, 0] - origin[edge, 0])
+    cy = pad(coords[:, 1] - origin[edge, 1])
     rho = rho - (normal * origin).sum(-1)
-    dist = cx * normal[edge, 0] + cy * normal[edge, 1] - rho[edge]
-    outside = dist > 0
-    n_out = np.bincount(edge, weights=outside, minlength=n_edges)
+    dist = cx * normal[:, :1] + cy * normal[:, 1:] - rho[:, None]
+    outside = (dist > 0) * mask
+    inside = mask - outside
+    n_out = outside.sum(1)
     n_in = counts - n_out
     enough = (n_in >= 3) & (n_out >= 3) & (counts >= _MIN_PIXELS)
-    safe_in = np.maximum(n_in, 1)
-    safe_out = np.maximum(n_out, 1)
-    A = np.bincount(edge, weights=values * ~outside, minlength=n_edges) / safe_in
-    B = np.bincount(edge, weights=values * outside, minlength=n_edges) / safe_out - A
+    A = (values_p * inside).sum(1) / np.maximum(n_in, 1)
+    B = (values_p * outside).sum(1) / np.maximum(n_out, 1) - A
     zero = np.zeros(n_edges)
     # alpha, rho, A0, A1, B0, B1, s
     params = np.stack(
         [np.arctan2(normal[:, 1], normal[:, 0]), rho, A, zero, B, zero, np.ones(n_edges)], -1
     )
     lam = np.full(n_edges, 1e-3)
-    extent = np.zeros(n_edges)
-    np.maximum.at(extent, edge, np.hypot(cx, cy))
+    extent = np.sqrt((cx * cx + cy * cy).max(1))
 
     def evaluate(pr: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        per = np.column_stack(
-            [np.cos(pr[:, 0]), np.sin(pr[:, 0]), pr[:, 1], 1.0 / np.maximum(pr[:, 6], 1e-3)]
-        )[edge]
-        z = (cx * per[:, 0] + cy * per[:, 1] - per[:, 2]) * per[:, 3]
-        cdf = ndtr(z)
-        model = pr[:, 2:6][edge]
+        inv_s = (1.0 / np.maximum(pr[:, 6], 1e-3))[:, None]
+        z = (cx * np.cos(pr[:, :1]) + cy * np.sin(pr[:, :1]) - pr[:, 1:2]) * inv_s
+        cdf = _gauss_cdf(z)
         residual = (
-            values - model[:, 0] - model[:, 1] * tau - (model[:, 2] + model[:, 3] * tau) * cdf
+            values_p - pr[:, 2:3] - pr[:, 3:4] * tau_p - (pr[:, 4:5] + pr[:, 5:6] * tau_p) * cdf
         )
-        cost = np.bincount(edge, weights=residual * residual, minlength=n_edges).astype(np.float64)
-        return residual, z, cdf, cost
+        residual *= mask
+        return residual, z, cdf, np.einsum("ij,ij->i", residual, residual)
 
     residual, z, cdf, cost = evaluate(params)
     eye = np.eye(7)
     diagonal = np.arange(7)
-    upper = np.triu_indices(7)
-    starts_used = starts[nonempty]
+    J = np.empty((n_edges, 7, width))
+    J[:, 2] = mask  # d model / d A0
+    J[:, 3] = tau_p  # d model / d A1 (tau is 0 in the padding)
     for _ in range(_ITERATIONS):
-        per = np.column_stack(
-            [
-                np.cos(params[:, 0]),
-                np.sin(params[:, 0]),
-                params[:, 4],
-                params[:, 5],
-                _INV_SQRT_2PI / params[:, 6],
-            ]
-        )[edge]
-        c, sn = per[:, 0], per[:, 1]
-        g = (per[:, 2] + per[:, 3] * tau) * np.exp(-0.5 * z * z) * per[:, 4]
-        # Jacobian rows (component first, so that products run over contiguous memory).
-        J = np.empty((7, len(z)))
-        np.multiply(g, cy * c - cx * sn, out=J[0])  # d model / d alpha
-        np.negative(g, out=J[1])  # d model / d rho
-        J[2] = 1.0  # d model / d A0
-        J[3] = tau  # d model / d A1
-        J[4] = cdf  # d model / d B0
-        np.multiply(tau, cdf, out=J[5])  # d model / d B1
-        np.multiply(J[1], z, out=J[6])  # d model / d s
-        products = np.add.reduceat(J[upper[0]] * J[upper[1]], starts_used, axis=1)
-        JtJ = np.zeros((n_edges, 7, 7))
-        packed = np.zeros((28, n_edges))
-        packed[:, nonempty] = products
-        JtJ[:, upper[0], upper[1]] = packed.T
-        JtJ[:, upper[1], upper[0]] = packed.T
-        Jtr = np.zeros((n_edges, 7))
-        Jtr[nonempty] = np.add.reduceat(J * residual, starts_used, axis=1).T
+        c, sn = np.cos(params[:, :1]), np.sin(params[:, :1])
+        g = (params[:, 4:5] + params[:, 5:6] * tau_p) * np.exp(-0.5 * z * z)
+        g *= mask * (_INV_SQRT_2PI / params[:, 6:7])
+        np.multiply(g, cy * c - cx * sn, out=J[:, 0])  # d model / d alpha
+        np.negative(g, out=J[:, 1])  # d model / d rho
+        np.multiply(cdf, mask, out=J[:, 4])  # d model / d B0
+        np.multiply(tau_p, J[:, 4], out=J[:, 5])  # d model / d B1
+        np.multiply(J[:, 1], z, out=J[:, 6])  # d model / d s
+        JtJ = np.matmul(J, np.ascontiguousarray(J.transpose(0, 2, 1)))  # BLAS: 3x faster
+        Jtr = np.matmul(J, residual[:, :, None])
         diag = JtJ[:, diagonal, diagonal]
         damped = JtJ + (lam[:, None] * diag + 1e-9)[:, :, None] * eye
         try:
-            step = np.linalg.solve(damped, Jtr[:, :, None])[:, :, 0]
+            step = np.linalg.solve(damped, Jtr)[:, :, 0]
         except np.linalg.LinAlgError:
             break
         trial = params + step
         r_t, z_t, cdf_t, cost_t = evaluate(trial)
         better = (cost_t < cost) & (trial[:, 6] > 0.05) & np.isfinite(cost_t)
         params = np.where(better[:, None], trial, params)
-        take = better[edge]
+        take = better[:, None]
         residual = np.where(take, r_t, residual)
         z = np.where(take, z_t, z)
         cdf = np.where(take, cdf_t, cdf)
@@ -230,11 +229,11 @@ def _fit_edges(
         lam = np.where(better, np.maximum(lam / 10.0, 1e-9), lam * 10.0)
         # Converged: no line moves by more than 1e-5 px over its band (a rejected step of a
         # converged edge is as small, so it counts too).
-        if ((np.abs(step[:, 1]) + np.abs(step[:, 0]) * extent) < 1e-5).all():
+        if ((np.abs(step[:, 1]) + np.abs(step[:, 0]) * extent) < _TOLERANCE_PX).all():
             break
     n = np.stack([np.cos(params[:, 0]), np.sin(params[:, 0])], -1)
     ok = enough & np.isfinite(params).all(1)
-    rms = np.sqrt(cost / np.maximum(counts, 1))
+    rms = np.sqrt(cost / safe_counts)
     ok &= (params[:, 6] > _BLUR_RANGE[0]) & (params[:, 6] < _BLUR_RANGE[1])
     ok &= (np.abs(params[:, 4]) > 20.0) & (rms < 0.2 * np.abs(params[:, 4]))
     return n, params[:, 1] + (n * origin).sum(-1), params[:, 6], params[:, 4], ok

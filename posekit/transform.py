@@ -8,7 +8,6 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from posekit.orientation import Orientation
 from posekit.validation import FloatArray, as_float_array, check_trailing_shape
 
 __all__ = ["Transform"]
@@ -85,8 +84,27 @@ class Transform:
 
     @property
     def quat(self) -> FloatArray:
-        """Quaternion ``(x, y, z, w)``, ``w >= 0``."""
-        return Orientation.from_matrix(self.R).as_quat()
+        """Quaternion ``(x, y, z, w)``, ``w >= 0`` (Shepperd's method: the largest component
+        first, so that no division is by a small number)."""
+        (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = self.R.tolist()
+        trace = m00 + m11 + m22
+        best = max(trace, m00, m11, m22)
+        if best == trace:
+            w = 0.5 * np.sqrt(1.0 + trace)
+            q = [(m21 - m12) / (4 * w), (m02 - m20) / (4 * w), (m10 - m01) / (4 * w), w]
+        elif best == m00:
+            x = 0.5 * np.sqrt(1.0 + m00 - m11 - m22)
+            q = [x, (m01 + m10) / (4 * x), (m02 + m20) / (4 * x), (m21 - m12) / (4 * x)]
+        elif best == m11:
+            y = 0.5 * np.sqrt(1.0 - m00 + m11 - m22)
+            q = [(m01 + m10) / (4 * y), y, (m12 + m21) / (4 * y), (m02 - m20) / (4 * y)]
+        else:
+            z = 0.5 * np.sqrt(1.0 - m00 - m11 + m22)
+            q = [(m02 + m20) / (4 * z), (m12 + m21) / (4 * z), z, (m10 - m01) / (4 * z)]
+        quat = np.array(q)
+        quat /= np.linalg.norm(quat)
+        result: FloatArray = -quat if quat[3] < 0 else quat
+        return result
 
     def __repr__(self) -> str:
         return f"Transform(rvec={self.rvec.round(6).tolist()}, t={self.t.round(6).tolist()})"

@@ -1,0 +1,384 @@
+"""The ``posekit`` command: every subcommand, exit status, output format and failure path."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import posekit
+from data_synth.dataset import read_truth, write_dataset
+from data_synth.render import render_scene
+from posekit.draw import axis_endpoints
+from posekit.records import CSV_COLUMNS, SCHEMA
+from tests.conftest import scene, tag_spec
+
+COMMANDS = ("detect", "annotate", "synth", "eval", "demo")
+
+
+def run(*args: str | Path, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "posekit_cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=300,
+    )
+
+
+def records(text: str) -> list[dict]:
+    return [json.loads(line) for line in text.splitlines() if line.strip()]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Six rendered 1280x720 images with 1-4 tags each, their camera and truth."""
+    folder = tmp_path_factory.mktemp("synth")
+    write_dataset(out=folder, preset="standard", scenes=6, seed=21)
+    return folder
+
+
+def test_version_and_help_for_every_command() -> None:
+    version = run("--version")
+    assert version.returncode == 0 and version.stdout.strip() == f"posekit {posekit.__version__}"
+    top = run("--help")
+    assert top.returncode == 0 and all(c in top.stdout for c in COMMANDS)
+    for command in COMMANDS:
+        done = run(command, "--help")
+        assert done.returncode == 0, command
+        assert "example" in done.stdout and f"posekit {command}" in done.stdout, command
+    bare = run()
+    assert bare.returncode == 2 and "usage" in bare.stderr
+
+
+def test_detect_writes_one_record_per_detection_in_input_order(
+    dataset: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "poses.jsonl"
+    done = run(
+        "detect",
+        dataset / "images",
+        "--camera",
+        dataset / "camera.yaml",
+        "--tag-size",
+        "0.16",
+        "--out",
+        out,
+        "--workers",
+        "1",
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout == ""
+    summary = done.stderr.strip().splitlines()[-1]
+    truth = read_truth(dataset)
+    n_tags = sum(len(t.tags) for t in truth)
+    assert summary.startswith(f"posekit detect: 6 images, {n_tags} tags, 0 failed")
+    found = records(out.read_text())
+    assert len(found) == n_tags
+    assert [Path(r["image"]).name for r in found] == [
+        Path(t.image).name for t in truth for _ in t.tags
+    ]
+    by_key = {(Path(t.image).name, tag.id): tag for t in truth for tag in t.tags}
+    for record in found:
+        assert record["schema"] == SCHEMA and record["frame"] is None
+        tag = by_key[(Path(record["image"]).name, record["id"])]
+        assert np.abs(np.array(record["corners"]) - tag.corners).max() < 0.3
+        pose = record["pose"]
+        assert np.linalg.norm(np.array(pose["tag2cam"]["t"]) - tag.t) < 0.01 * np.linalg.norm(tag.t)
+        assert pose["pnp_agreement_deg"] < 1e-9
+        np.testing.assert_allclose(
+            posekit.Orientation.from_abdfgh(pose["abdfgh"]).as_matrix(),
+            pose["tag2cam"]["R"],
+            atol=1e-9,
+        )
+    again = run(
+        "detect",
+        dataset / "images",
+        "--camera",
+        dataset / "camera.yaml",
+        "--tag-size",
+        "0.16",
+        "--out",
+        out,
+    )
+    assert again.returncode == 2 and "--force" in again.stderr
+
+
+def test_two_workers_give_the_same_records_in_the_same_order(dataset: Path) -> None:
+    outputs = []
+    for workers in ("1", "2"):
+        done = run(
+            "detect",
+            dataset / "images",
+            "--camera",
+            dataset / "camera.yaml",
+            "--tag-size",
+            "0.16",
+            "--workers",
+            workers,
+            "--quiet",
+        )
+        assert done.returncode == 0 and done.stderr == "", done.stderr
+        outputs.append(done.stdout)
+    assert outputs[0] == outputs[1] and len(records(outputs[0])) > 6
+
+
+def test_csv_has_a_header_and_the_jsonl_content(dataset: Path) -> None:
+    image = sorted((dataset / "images").iterdir())[0]
+    args = (image, "--camera", dataset / "camera.yaml", "--tag-size", "0.16", "--quiet")
+    as_csv = run("detect", *args, "--format", "csv")
+    as_jsonl = run("detect", *args)
+    assert as_csv.returncode == 0 and as_jsonl.returncode == 0
+    rows = list(csv.DictReader(io.StringIO(as_csv.stdout)))
+    assert list(rows[0]) == CSV_COLUMNS
+    jsonl = records(as_jsonl.stdout)
+    assert len(rows) == len(jsonl) > 0
+    for row, record in zip(rows, jsonl, strict=True):
+        assert int(row["id"]) == record["id"] and row["frame"] == ""
+        assert float(row["c2y"]) == record["corners"][2][1]
+        assert float(row["tz"]) == record["pose"]["tag2cam"]["t"][2]
+        assert float(row["h"]) == record["pose"]["abdfgh"][5]
+        assert float(row["cam_psi_deg"]) == record["pose"]["camera_in_tag"]["psi_deg"]
+
+
+def test_a_corrupt_image_among_good_ones_fails_alone(dataset: Path, tmp_path: Path) -> None:
+    folder = tmp_path / "mixed"
+    shutil.copytree(dataset / "images", folder)
+    good = sorted(folder.iterdir())
+    data = good[2].read_bytes()
+    (folder / "truncated.png").write_bytes(data[: len(data) // 3])
+    (folder / "text.png").write_text("not an image")
+    (folder / "empty.jpg").write_bytes(b"")
+    cv2.imwrite(str(folder / "small.png"), np.full((240, 320), 128, np.uint8))
+    out = tmp_path / "poses.jsonl"
+    done = run(
+        "detect",
+        folder,
+        "--camera",
+        dataset / "camera.yaml",
+        "--tag-size",
+        "0.16",
+        "--out",
+        out,
+        "--workers",
+        "2",
+    )
+    assert done.returncode == 1
+    assert "Traceback" not in done.stderr
+    warnings = [line for line in done.stderr.splitlines() if line.startswith("warning:")]
+    assert len(warnings) == 4
+    for name in ("truncated.png", "text.png", "empty.jpg", "small.png"):
+        assert sum(name in w for w in warnings) == 1, name
+    assert any("320x240" in w and "1280x720" in w for w in warnings)
+    assert "10 images" in done.stderr and "4 failed" in done.stderr
+    images = {Path(r["image"]).name for r in records(out.read_text())}
+    assert images == {p.name for p in good}
+
+
+@pytest.mark.parametrize(
+    ("extra", "expected"),
+    [
+        ((), "--camera FILE"),
+        (("--camera", "missing.yaml"), "missing.yaml"),
+        (("--camera", "bad.yaml"), "bad.yaml"),
+        (("--camera", "camera.yaml", "--sizes", "sizes.yaml"), "sizes.yaml"),
+    ],
+)
+def test_configuration_errors_exit_2_with_one_line(
+    dataset: Path, tmp_path: Path, extra: tuple[str, ...], expected: str
+) -> None:
+    shutil.copy(dataset / "camera.yaml", tmp_path / "camera.yaml")
+    (tmp_path / "bad.yaml").write_text("camera_matrix: [1, 2, 3]\n")
+    (tmp_path / "sizes.yaml").write_text("7: big\n")
+    done = run("detect", dataset / "images", "--tag-size", "0.16", *extra, cwd=tmp_path)
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in done.stderr, done.stderr
+    assert expected in lines[0]
+    if not extra:
+        assert "--fov DEGREES" in lines[0]
+
+
+def test_no_inputs_exit_2(dataset: Path, tmp_path: Path) -> None:
+    done = run("detect", tmp_path, "--camera", dataset / "camera.yaml", "--tag-size", "0.16")
+    assert done.returncode == 2 and "No input images" in done.stderr
+    missing = run(
+        "detect",
+        tmp_path / "nothing.png",
+        "--camera",
+        dataset / "camera.yaml",
+        "--tag-size",
+        "0.16",
+    )
+    assert missing.returncode == 1 and "nothing.png: no such image file" in missing.stderr
+
+
+def test_fov_camera_warns_that_poses_are_approximate(dataset: Path) -> None:
+    image = sorted((dataset / "images").iterdir())[0]
+    done = run("detect", image, "--fov", "70", "--tag-size", "0.16")
+    assert done.returncode == 0, done.stderr
+    assert "approximate" in done.stderr and "1280x720" in done.stderr
+    assert all(r["pose"] is not None for r in records(done.stdout))
+
+
+def test_sizes_file_sets_size_per_id(dataset: Path, tmp_path: Path) -> None:
+    image = sorted((dataset / "images").iterdir())[0]
+    first = records(
+        run(
+            "detect", image, "--camera", dataset / "camera.yaml", "--tag-size", "0.16", "--quiet"
+        ).stdout
+    )
+    marker = first[0]["id"]
+    (tmp_path / "sizes.json").write_text(json.dumps({f"tag36h11:{marker}": 0.32}))
+    sized = records(
+        run(
+            "detect",
+            image,
+            "--camera",
+            dataset / "camera.yaml",
+            "--tag-size",
+            "0.16",
+            "--sizes",
+            tmp_path / "sizes.json",
+            "--quiet",
+        ).stdout
+    )
+    assert sized[0]["tag_size"] == 0.32
+    assert sized[0]["pose"]["distance"] == pytest.approx(2 * first[0]["pose"]["distance"])
+
+
+def test_video_frames_are_numbered(dataset: Path, tmp_path: Path) -> None:
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (1280, 720))
+    if not writer.isOpened():
+        pytest.skip("this OpenCV build cannot write MJPG AVI files")
+    images = sorted((dataset / "images").iterdir())
+    for path in images:
+        writer.write(cv2.imread(str(path)))
+    writer.release()
+    done = run(
+        "detect",
+        video,
+        "--every",
+        "2",
+        "--camera",
+        dataset / "camera.yaml",
+        "--tag-size",
+        "0.16",
+        "--quiet",
+    )
+    assert done.returncode == 0, done.stderr
+    found = records(done.stdout)
+    assert sorted({r["frame"] for r in found}) == [0, 2, 4]
+    truth = read_truth(dataset)
+    for frame in (0, 2, 4):
+        ids = sorted(r["id"] for r in found if r["frame"] == frame)
+        assert ids == sorted(t.id for t in truth[frame].tags)
+
+
+def test_annotate_writes_images_under_their_relative_paths(dataset: Path, tmp_path: Path) -> None:
+    source = tmp_path / "in"
+    (source / "sub").mkdir(parents=True)
+    images = sorted((dataset / "images").iterdir())
+    shutil.copy(images[0], source / images[0].name)
+    shutil.copy(images[1], source / "sub" / images[1].name)
+    out = tmp_path / "out"
+    done = run(
+        "annotate",
+        source,
+        "--recursive",
+        "--camera",
+        dataset / "camera.yaml",
+        "--tag-size",
+        "0.16",
+        "--out-dir",
+        out,
+    )
+    assert done.returncode == 0, done.stderr
+    assert (out / images[0].name).is_file() and (out / "sub" / images[1].name).is_file()
+    assert len(records((out / "poses.jsonl").read_text())) > 0
+    again = run(
+        "annotate",
+        source,
+        "--camera",
+        dataset / "camera.yaml",
+        "--tag-size",
+        "0.16",
+        "--out-dir",
+        out,
+    )
+    assert again.returncode == 2 and "--force" in again.stderr
+
+
+def test_annotated_axes_lie_where_the_pose_projects_them(tmp_path: Path) -> None:
+    spec, image, _ = scene(tag_spec(distance=0.9, tilt_deg=(35.0, 30.0), spin_deg=20.0))
+    cv2.imwrite(str(tmp_path / "in.png"), image)
+    camera = spec.camera_model()
+    camera.to_file(tmp_path / "camera.yaml")
+    done = run(
+        "annotate",
+        tmp_path / "in.png",
+        "--camera",
+        tmp_path / "camera.yaml",
+        "--tag-size",
+        "0.16",
+        "--out-dir",
+        tmp_path / "out",
+        "--quiet",
+    )
+    assert done.returncode == 0, done.stderr
+    drawn = cv2.imread(str(tmp_path / "out" / "in.png")).astype(int)
+    (record,) = records((tmp_path / "out" / "poses.jsonl").read_text())
+    pose = record["pose"]["tag2cam"]
+    tag2cam = posekit.Transform(np.array(pose["R"]), np.array(pose["t"]))
+    ends = axis_endpoints(tag2cam, camera, 0.08)
+    for axis, color in enumerate(((0, 0, 255), (0, 255, 0), (255, 0, 0))):
+        start, end = ends[0], ends[axis + 1]
+        assert np.linalg.norm(end - start) > 20
+        for fraction in np.linspace(0.3, 0.8, 6):
+            x, y = np.round(start + fraction * (end - start)).astype(int)
+            assert np.abs(drawn[y, x] - color).max() < 80, (axis, fraction, drawn[y, x])
+        # Beside the line (4 px across it) the image is not the axis colour.
+        normal = np.array([-(end - start)[1], (end - start)[0]]) / np.linalg.norm(end - start)
+        x, y = np.round(start + 0.55 * (end - start) + 6 * normal).astype(int)
+        assert np.abs(drawn[y, x] - color).max() > 80
+    x0, y0 = np.round(np.array(record["corners"][0])).astype(int)
+    assert np.abs(drawn[y0, x0] - (255, 0, 255)).max() < 80  # the corner-0 mark
+
+
+def test_demo_prints_its_summary_and_leaves_annotated_images(tmp_path: Path) -> None:
+    done = run("demo", "--out-dir", tmp_path / "demo", "--scenes", "3")
+    assert done.returncode == 0, done.stderr
+    assert "apriltag  all" in done.stdout and "annotated images" in done.stdout
+    annotated = sorted((tmp_path / "demo" / "annotated").glob("*.png"))
+    assert len(annotated) == 3
+    assert (tmp_path / "demo" / "report" / "report.json").is_file()
+    again = run("demo", "--out-dir", tmp_path / "demo", "--scenes", "3")
+    assert again.returncode == 2 and "--force" in again.stderr
+
+
+def test_detect_library_call_matches_the_command(dataset: Path) -> None:
+    image = sorted((dataset / "images").iterdir())[0]
+    camera = posekit.Camera.from_file(dataset / "camera.yaml")
+    library = posekit.detect(str(image), camera=camera, tag_size=0.16)
+    command = records(
+        run(
+            "detect", image, "--camera", dataset / "camera.yaml", "--tag-size", "0.16", "--quiet"
+        ).stdout
+    )
+    assert [d.id for d in library] == [r["id"] for r in command]
+    for det, record in zip(library, command, strict=True):
+        np.testing.assert_allclose(det.corners, record["corners"], atol=1e-6)
+
+
+def test_render_helper_is_deterministic() -> None:
+    spec, image, _ = scene(tag_spec())
+    assert np.array_equal(render_scene(spec)[0], image)
