@@ -15,8 +15,8 @@ from collections.abc import Callable
 import numpy as np
 
 import posekit
+from data_synth.dataset import dataset_specs
 from data_synth.evaluate import match_detections, summarize
-from data_synth.presets import make_scenes
 from data_synth.render import render_scene
 from posekit.backends.apriltag import APRILTAG_PIXEL_OFFSET, AprilTagBackend
 from posekit.backends.aruco import ArucoBackend
@@ -31,7 +31,8 @@ def main() -> None:
     parser.add_argument("--passes", type=int, default=3)
     args = parser.parse_args()
 
-    specs = make_scenes(args.preset, args.scenes, args.seed)
+    # One camera for all scenes (as posekit synth writes them), so detectors can be given it.
+    specs = dataset_specs(args.preset, args.scenes, args.seed)
     t0 = time.perf_counter()
     scenes = [(spec, *render_scene(spec)) for spec in specs]
     print(
@@ -64,8 +65,9 @@ def main() -> None:
         "aruco subpix": (aruco.detect, True),
     }
     detectors = {
-        "posekit default (apriltag)": posekit.Detector(),
-        "posekit aruco + edge fit": posekit.Detector(backend="aruco"),
+        # The camera lets the edge fit work in undistorted coordinates (straight sides).
+        "posekit default (apriltag)": posekit.Detector(camera=camera),
+        "posekit aruco + edge fit": posekit.Detector(backend="aruco", camera=camera),
     }
     for name, det in detectors.items():
         configs[name] = (det.detect, True)

@@ -7,7 +7,7 @@ import sys
 from typing import Any
 
 from posekit.batch import annotate_files
-from posekit_cli.common import add_detector_arguments, detector_config
+from posekit_cli.common import add_detector_arguments, detector_config, warn
 
 EXAMPLE = """example:
   posekit annotate photos/ --camera camera.yaml --tag-size 0.16 --out-dir annotated/"""
@@ -28,10 +28,7 @@ def add_parser(commands: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    def warn(message: str) -> None:
-        print(message, file=sys.stderr)
-
-    config = detector_config(args, warn)
+    config = detector_config(args)
     summary = annotate_files(
         inputs=args.paths,
         out_dir=args.out_dir,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +20,11 @@ CAMERA_HELP = (
     '{"fx", "fy", "cx", "cy", "dist", "width", "height"}), or --fov DEGREES for an approximate '
     "camera from the horizontal field of view"
 )
+
+
+def warn(message: str) -> None:
+    """Warnings go to stderr, with or without --quiet (which silences progress and summary)."""
+    print(message, file=sys.stderr)
 
 
 class UsageError(PosekitError):
@@ -98,7 +104,7 @@ def _read_sizes(path: str) -> dict[Any, float]:
     return sizes
 
 
-def detector_config(args: argparse.Namespace, warn: Any) -> DetectorConfig:
+def detector_config(args: argparse.Namespace) -> DetectorConfig:
     if args.camera is None and args.fov is None:
         raise UsageError(CAMERA_HELP)
     if args.camera is not None:

@@ -7,7 +7,7 @@ import sys
 from typing import Any
 
 from posekit.batch import detect_files
-from posekit_cli.common import add_detector_arguments, detector_config
+from posekit_cli.common import add_detector_arguments, detector_config, warn
 
 EXAMPLE = """example:
   posekit detect photos/ --camera camera.yaml --tag-size 0.16 --out poses.jsonl
@@ -30,8 +30,7 @@ def add_parser(commands: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    warn = _warner(args.quiet)
-    config = detector_config(args, warn)
+    config = detector_config(args)
     summary = detect_files(
         inputs=args.paths,
         config=config,
@@ -47,10 +46,3 @@ def run(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(f"posekit detect: {summary.line()}", file=sys.stderr)
     return 1 if summary.failures else 0
-
-
-def _warner(quiet: bool) -> Any:
-    def warn(message: str) -> None:
-        print(message, file=sys.stderr)
-
-    return warn

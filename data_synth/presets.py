@@ -35,7 +35,6 @@ class Preset:
     lighting_gradient: tuple[float, float] = (0.0, 0.3)
     jpeg_quality: tuple[int, int] | None = None
     occlusion: bool = False
-    board: bool = False
     min_separation_px: float = 8.0
     extra: dict[str, float] = field(default_factory=dict)
 

@@ -75,24 +75,8 @@ def annotate(
             label += f" {det.pose.distance:.2f}m th{theta:.0f} ph{phi:.0f} ps{psi:.0f}"
         top = det.corners[:, 1].min()
         org = (int(det.corners[:, 0].min()), int(max(12 * font, top - 4 * thickness)))
-        cv2.putText(
-            canvas,
-            label,
-            org,
-            cv2.FONT_HERSHEY_SIMPLEX,
-            font,
-            (0, 0, 0),
-            thickness + 2,
-            cv2.LINE_AA,
-        )
-        cv2.putText(
-            canvas,
-            label,
-            org,
-            cv2.FONT_HERSHEY_SIMPLEX,
-            font,
-            (255, 255, 255),
-            thickness,
-            cv2.LINE_AA,
-        )
+        for color, width in (((0, 0, 0), thickness + 2), ((255, 255, 255), thickness)):
+            cv2.putText(
+                canvas, label, org, cv2.FONT_HERSHEY_SIMPLEX, font, color, width, cv2.LINE_AA
+            )  # a dark halo first, so the label reads on any background
     return canvas
