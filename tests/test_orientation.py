@@ -334,3 +334,22 @@ def test_bad_input_raises_value_error_naming_the_index(call: object, message: st
     with pytest.raises(InvalidInputError, match=message) as info:
         call()  # type: ignore[operator]
     assert isinstance(info.value, ValueError)
+
+
+def test_single_pose_path_gives_the_batch_kernels_numbers() -> None:
+    """One nose/side pair takes a float fast path; it must give the array kernel's bits."""
+    rng = np.random.default_rng(12)
+    nose = rng.standard_normal((2000, 3)) * 10.0 ** rng.uniform(-3, 3, (2000, 1))
+    side = rng.standard_normal((2000, 3))
+    batch = Orientation.from_points(nose, side).abdfgh
+    single = np.array(
+        [Orientation.from_points(n, s).abdfgh for n, s in zip(nose, side, strict=True)]
+    )
+    assert np.array_equal(single, batch)
+    # Where the fast path must hand over: the pole, a parallel side, bad input.
+    pole = Orientation.from_points([0.0, 0.0, 2.0], [1.0, 1.0, 0.0])
+    assert pole.abdfgh[4] == 1.0 and pole.abdfgh[5] == 0.0
+    with pytest.raises(InvalidInputError, match="parallel"):
+        Orientation.from_points([1.0, 2.0, 3.0], [2.0, 4.0, 6.0])
+    with pytest.raises(InvalidInputError, match="finite"):
+        Orientation.from_points([1.0, np.nan, 3.0], [0.0, 1.0, 0.0])
