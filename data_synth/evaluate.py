@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -55,13 +56,13 @@ def match_detections(
     used: set[tuple[str, int]] = set()
     false_positives: list[Detection] = []
     found: dict[tuple[str, int], Detection] = {}
-    for det in detections:
-        key = (det.family, det.id)
+    for candidate in detections:
+        key = (candidate.family, candidate.id)
         if key not in by_key or key in used:
-            false_positives.append(det)
+            false_positives.append(candidate)
             continue
         used.add(key)
-        found[key] = det
+        found[key] = candidate
     matches = []
     for truth in truths:
         det = found.get((truth.family, truth.id))
@@ -173,7 +174,7 @@ def default_backend(truths: Sequence[TagTruth]) -> str:
 
 
 def detector_for(
-    truths: Sequence[TagTruth], camera: Camera, backend: str | None = None, **options: object
+    truths: Sequence[TagTruth], camera: Camera, backend: str | None = None, **options: Any
 ) -> Detector:
     """The detector ``posekit eval`` runs: the truth's families and sizes, posekit defaults."""
     sizes = {(t.family, t.id): t.size for t in truths}
@@ -189,7 +190,7 @@ def detector_for(
 
 
 def evaluate_scenes(
-    specs: Sequence[SceneSpec], backend: str | None = None, **options: object
+    specs: Sequence[SceneSpec], backend: str | None = None, **options: Any
 ) -> tuple[Summary, list[Match]]:
     """Render scenes in memory, run the pipeline, compare with the truth (no files).
 

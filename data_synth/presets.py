@@ -6,7 +6,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from data_synth.spec import CameraSpec, Occluder, SceneSpec, TagSpec
+from data_synth.spec import CameraSpec, Occluder, SceneSpec, TagSpec, as_mat3, as_vec3
 from posekit.errors import InvalidInputError
 from posekit.families import get_family
 
@@ -197,9 +197,7 @@ def make_scene(preset: Preset | str, seed: int) -> SceneSpec:
             continue
         used_ids.add((fam.name, tag_id))
         placed.append((centre, radius))
-        tags.append(
-            TagSpec(fam.name, tag_id, p.tag_size, tuple(map(tuple, R.tolist())), tuple(t.tolist()))  # type: ignore[arg-type]
-        )
+        tags.append(TagSpec(fam.name, tag_id, p.tag_size, as_mat3(R.tolist()), as_vec3(t.tolist())))
     occluders: tuple[Occluder, ...] = ()
     if p.occlusion and placed:
         polys = []

@@ -100,7 +100,8 @@ def _background(spec: SceneSpec, rng: np.random.Generator) -> FloatArray:
         up = cv2.resize(small, (spec.width, spec.height), interpolation=cv2.INTER_CUBIC)
         image += weight * up
     image = spec.background_gray + 35.0 * image / max(image.std(), 1e-9)
-    return np.clip(image, 5.0, 250.0)
+    result: FloatArray = np.clip(image, 5.0, 250.0)
+    return result
 
 
 def _project(camera: Camera, tag: TagSpec, points: FloatArray) -> FloatArray:
@@ -285,7 +286,10 @@ def render_scene(spec: SceneSpec) -> tuple[npt.NDArray[np.uint8], list[TagTruth]
         )
         image *= spec.gain * (1.0 + spec.lighting_gradient * ramp)
     if spec.blur_sigma > 0:
-        image = cv2.GaussianBlur(image, (0, 0), spec.blur_sigma, borderType=cv2.BORDER_REFLECT)
+        image = np.asarray(
+            cv2.GaussianBlur(image, (0, 0), spec.blur_sigma, borderType=cv2.BORDER_REFLECT),
+            dtype=np.float64,
+        )
     if spec.noise_sigma > 0:
         image = image + rng.standard_normal(image.shape) * spec.noise_sigma
     out = np.clip(np.round(image), 0, 255).astype(np.uint8)
@@ -293,6 +297,6 @@ def render_scene(spec: SceneSpec) -> tuple[npt.NDArray[np.uint8], list[TagTruth]
         ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(spec.jpeg_quality)])
         if not ok:
             raise RuntimeError("JPEG encoding failed")
-        out = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+        out = np.asarray(cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE), dtype=np.uint8)
     truths = [_truth(spec, camera, tag) for tag in spec.tags]
     return out, truths

@@ -10,7 +10,22 @@ import numpy as np
 
 from posekit.camera import Camera
 
-__all__ = ["CameraSpec", "Occluder", "SceneSpec", "TagSpec"]
+__all__ = ["CameraSpec", "Occluder", "SceneSpec", "TagSpec", "as_mat3", "as_vec3"]
+
+Vec3 = tuple[float, float, float]
+Mat3 = tuple[Vec3, Vec3, Vec3]
+
+
+def as_vec3(values: Any) -> Vec3:
+    """Three floats as a tuple (JSON lists and numpy rows alike)."""
+    x, y, z = (float(v) for v in values)
+    return (x, y, z)
+
+
+def as_mat3(rows: Any) -> Mat3:
+    """A 3x3 matrix as a tuple of row tuples."""
+    a, b, c = (as_vec3(row) for row in rows)
+    return (a, b, c)
 
 
 @dataclass(frozen=True)
@@ -100,13 +115,15 @@ class SceneSpec:
                 family=t["family"],
                 id=int(t["id"]),
                 size=float(t["size"]),
-                R=tuple(tuple(float(v) for v in row) for row in t["R"]),
-                t=tuple(float(v) for v in t["t"]),  # type: ignore[arg-type]
+                R=as_mat3(t["R"]),
+                t=as_vec3(t["t"]),
             )
             for t in data["tags"]
         )
         occluders = tuple(
-            Occluder(tuple(tuple(p) for p in o["polygon"]), float(o.get("gray", 40.0)))  # type: ignore[arg-type]
+            Occluder(
+                tuple((float(x), float(y)) for x, y in o["polygon"]), float(o.get("gray", 40.0))
+            )
             for o in data.get("occluders", ())
         )
         rest = {k: v for k, v in data.items() if k not in ("camera", "tags", "occluders")}

@@ -9,7 +9,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from data_synth.render import TagTruth, render_scene
-from data_synth.spec import CameraSpec, SceneSpec, TagSpec
+from data_synth.spec import CameraSpec, SceneSpec, TagSpec, as_mat3, as_vec3
 
 REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
 
@@ -38,7 +38,7 @@ def tag_spec(
     facing = np.diag([1.0, -1.0, -1.0])
     R = facing @ Rotation.from_euler("xyz", [*tilt_deg, spin_deg], degrees=True).as_matrix()
     t = (offset[0], offset[1], distance)
-    return TagSpec(family, tag_id, size, tuple(map(tuple, R.tolist())), t)  # type: ignore[arg-type]
+    return TagSpec(family, tag_id, size, as_mat3(R.tolist()), as_vec3(t))
 
 
 def scene(
