@@ -8,6 +8,8 @@ from posekit.detect import Detector, detect
 from posekit.detection import Detection
 from posekit.errors import CameraFileError, ImageError, InvalidInputError, PosekitError
 from posekit.families import FAMILIES, Family, get_family
+from posekit.layout import Layout, LayoutError, LayoutTag
+from posekit.locate import CameraLocation, body_orientation, locate_camera
 from posekit.orientation import Orientation, angle_between, mixed_product
 from posekit.pose import PoseSolution, TagPose, estimate_pose
 from posekit.transform import Transform
@@ -18,11 +20,15 @@ __all__ = [
     "FAMILIES",
     "Camera",
     "CameraFileError",
+    "CameraLocation",
     "Detection",
     "Detector",
     "Family",
     "ImageError",
     "InvalidInputError",
+    "Layout",
+    "LayoutError",
+    "LayoutTag",
     "Orientation",
     "PoseSolution",
     "PosekitError",
@@ -30,8 +36,10 @@ __all__ = [
     "Transform",
     "__version__",
     "angle_between",
+    "body_orientation",
     "detect",
     "estimate_pose",
     "get_family",
+    "locate_camera",
     "mixed_product",
 ]

@@ -1,0 +1,154 @@
+"""Camera pose from several tags (``posekit.locate_camera``) and body orientation from tag
+positions (``posekit.body_orientation``), on rendered scenes, against single tags in the same run.
+
+Run: ``.venv/bin/python bench/locate.py [--scenes 40] [--noise-renders 200]``
+
+1. Boards of 4-12 tags on a wall, random camera poses: median rotation and position error of
+   the joint pose against the best single tag of the same image (the one nearest the truth,
+   an upper bound on what any single-tag choice could do).
+2. Covariance honesty: one scene rendered with fresh noise many times; the share of renders
+   whose rotation and position errors fall within the reported 2 sigma, per axis.
+3. Three tags 0.5 m apart on a body at 3 m: median error of the orientation from their
+   positions against each tag's own rotation.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+import posekit
+from data_synth.render import render_scene
+from data_synth.spec import CameraSpec, SceneSpec, TagSpec, as_mat3, as_vec3
+from posekit import Layout, Transform, body_orientation, locate_camera
+from posekit.orientation import angle_between
+
+CAMERA = CameraSpec(900.0, 900.0, 639.5, 359.5)
+SIZE = 0.16
+
+
+def deg(R1: np.ndarray, R2: np.ndarray) -> float:
+    return float(np.degrees(angle_between(R1, R2)))
+
+
+def board_layout(n: int, rng: np.random.Generator) -> Layout:
+    cols = int(np.ceil(np.sqrt(n * 1.5)))
+    tags = []
+    for i in range(n):
+        x, y = (i % cols - (cols - 1) / 2) * 0.25, (i // cols - 1) * 0.25
+        tags.append({"id": int(i), "center": [x, y, 0.0], "quat_xyzw": [0, 0, 0, 1]})
+    return Layout.from_dict({"size": SIZE, "tags": tags})
+
+
+def random_camera(rng: np.random.Generator) -> Transform:
+    """A camera 2-3.5 m from the wall, looking at the board's centre within 20 degrees."""
+    facing = np.diag([1.0, -1.0, -1.0])
+    R = facing @ Rotation.from_euler("xyz", rng.uniform(-20, 20, 3), degrees=True).as_matrix()
+    return Transform(R, -R[:, 2] * rng.uniform(2.0, 3.5))
+
+
+def render(layout: Layout, cam2world: Transform, seed: int) -> tuple[np.ndarray, posekit.Camera]:
+    world2cam = cam2world.inv()
+    specs = [
+        TagSpec(
+            t.family,
+            t.id,
+            t.size,
+            as_mat3((world2cam * t.tag2world).R),
+            as_vec3((world2cam * t.tag2world).t),
+        )
+        for t in layout
+    ]
+    spec = SceneSpec(1280, 720, CAMERA, tuple(specs), seed=seed, blur_sigma=0.8, noise_sigma=3.0)
+    image, _ = render_scene(spec)
+    return image, spec.camera_model()
+
+
+def boards(scenes: int) -> None:
+    rng = np.random.default_rng(1)
+    joint_rot, joint_pos, single_rot, single_pos, used = [], [], [], [], []
+    for s in range(scenes):
+        layout = board_layout(int(rng.integers(4, 13)), rng)
+        cam2world = random_camera(rng)
+        image, camera = render(layout, cam2world, seed=s)
+        dets = posekit.detect(image, camera=camera, tag_size=SIZE)
+        located = locate_camera(dets, camera, layout)
+        joint_rot.append(deg(located.cam2world.R, cam2world.R))
+        joint_pos.append(np.linalg.norm(located.cam2world.t - cam2world.t))
+        singles = [layout[(d.family, d.id)].tag2world * d.pose.cam2tag for d in dets]
+        single_rot.append(min(deg(c.R, cam2world.R) for c in singles))
+        single_pos.append(min(np.linalg.norm(c.t - cam2world.t) for c in singles))
+        used.append(len(located.used))
+    jr, jp, sr, sp = (float(np.median(v)) for v in (joint_rot, joint_pos, single_rot, single_pos))
+    print(f"1. boards of 4-12 tags, {scenes} scenes (median {np.median(used):.0f} tags used):")
+    print(f"   joint: rotation {jr:.4f} deg, position {jp * 1000:.2f} mm")
+    print(f"   best single tag: rotation {sr:.4f} deg, position {sp * 1000:.2f} mm")
+    print(
+        f"   ratio single / joint: rotation {sr / jr:.2f}x (target >= 3), "
+        f"position {sp / jp:.2f}x (target >= 2)"
+    )
+
+
+def covariance(renders: int) -> None:
+    rng = np.random.default_rng(2)
+    layout = board_layout(8, rng)
+    cam2world = random_camera(rng)
+    inside_rot, inside_pos = [], []
+    for seed in range(renders):
+        image, camera = render(layout, cam2world, seed=1000 + seed)
+        located = locate_camera(posekit.detect(image, camera=camera, tag_size=SIZE), camera, layout)
+        rot = Rotation.from_matrix(located.cam2world.R @ cam2world.R.T).as_rotvec()
+        sigma = np.sqrt(np.diag(located.covariance))
+        inside_rot.append(np.abs(rot) <= 2 * sigma[:3])
+        inside_pos.append(np.abs(located.cam2world.t - cam2world.t) <= 2 * sigma[3:])
+    r, p = np.mean(inside_rot, axis=0), np.mean(inside_pos, axis=0)
+    print(f"3. covariance over {renders} noisy renders of one 8-tag scene: share within 2 sigma")
+    print(
+        f"   rotation about x, y, z: {r.round(3).tolist()}; position x, y, z: "
+        f"{p.round(3).tolist()} (about 0.95 expected)"
+    )
+
+
+def body(scenes: int) -> None:
+    rng = np.random.default_rng(3)
+    from_positions, per_tag = [], []
+    on_body = {0: [0.0, 0.0, 0.0], 1: [0.5, 0.0, 0.0], 2: [0.0, 0.5, 0.0]}
+    for s in range(scenes):
+        R = (
+            np.diag([1.0, -1.0, -1.0])
+            @ Rotation.from_euler("xyz", rng.uniform(-35, 35, 3), degrees=True).as_matrix()
+        )
+        body2cam = Transform(R, [rng.uniform(-0.2, 0.2), rng.uniform(-0.1, 0.1), 3.0])
+        specs = []
+        for i, point in on_body.items():
+            tag2cam = body2cam * Transform(np.eye(3), np.array(point) - [0.25, 0.25, 0.0])
+            specs.append(TagSpec("tag36h11", i, SIZE, as_mat3(tag2cam.R), as_vec3(tag2cam.t)))
+        spec = SceneSpec(1280, 720, CAMERA, tuple(specs), seed=s, blur_sigma=0.8, noise_sigma=3.0)
+        image, _ = render_scene(spec)
+        dets = posekit.detect(image, camera=spec.camera_model(), tag_size=SIZE)
+        if len(dets) < 3:
+            continue
+        from_positions.append(deg(body_orientation(dets, origin=0, nose=1, side=2).as_matrix(), R))
+        per_tag.append([deg(d.pose.tag2cam.R, R) for d in dets])
+    tags = np.median(np.array(per_tag), axis=0)
+    print(f"4. three tags 0.5 m apart at 3 m, {len(from_positions)} scenes: median error")
+    print(
+        f"   from positions {np.median(from_positions):.4f} deg; each tag's own rotation "
+        f"{', '.join(f'{v:.4f}' for v in tags)} deg"
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenes", type=int, default=40)
+    parser.add_argument("--noise-renders", type=int, default=200)
+    args = parser.parse_args()
+    boards(args.scenes)
+    covariance(args.noise_renders)
+    body(args.scenes)
+
+
+if __name__ == "__main__":
+    main()

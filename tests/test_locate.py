@@ -1,0 +1,203 @@
+"""Layouts, the joint camera pose from several tags, and orientation from tag positions."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from scipy.spatial.transform import Rotation
+
+import posekit
+from data_synth.render import render_scene
+from data_synth.spec import CameraSpec, SceneSpec, TagSpec, as_mat3, as_vec3
+from posekit import Layout, LayoutError, Transform, body_orientation, locate_camera
+from posekit.orientation import angle_between
+
+CAMERA = CameraSpec(900.0, 900.0, 639.5, 359.5)
+#: The camera 2.2 m from a wall (the world's z = 0 plane, z out of it), looking into it.
+CAM2WORLD = Transform(
+    np.diag([1.0, -1.0, -1.0]) @ Rotation.from_euler("xyz", [12, -9, 4], degrees=True).as_matrix(),
+    [0.25, 0.1, 2.2],
+)
+
+
+def board(ids: range = range(6), spacing: float = 0.3, size: float = 0.16) -> Layout:
+    """Tags in a 3 x 2 grid on the wall, upright (tag frame = world frame)."""
+    tags = []
+    for n, i in enumerate(ids):
+        x, y = (n % 3 - 1) * spacing, (n // 3 - 0.5) * spacing
+        tags.append(
+            {"id": i, "center": [x, y, 0.0], "nose": [x + 0.1, y, 0.0], "side": [x, y + 0.1, 0.0]}
+        )
+    return Layout.from_dict({"family": "tag36h11", "size": size, "tags": tags})
+
+
+def render(
+    layout: Layout,
+    cam2world: Transform = CAM2WORLD,
+    seed: int = 1,
+    moved: dict[int, np.ndarray] | None = None,
+) -> tuple[np.ndarray, posekit.Camera]:
+    world2cam = cam2world.inv()
+    specs = []
+    for tag in layout:
+        tag2world = tag.tag2world
+        if moved and tag.id in moved:
+            tag2world = Transform(tag2world.R, tag2world.t + moved[tag.id])
+        tag2cam = world2cam * tag2world
+        specs.append(TagSpec(tag.family, tag.id, tag.size, as_mat3(tag2cam.R), as_vec3(tag2cam.t)))
+    spec = SceneSpec(1280, 720, CAMERA, tuple(specs), seed=seed, blur_sigma=0.8, noise_sigma=3.0)
+    image, _ = render_scene(spec)
+    return image, spec.camera_model()
+
+
+def test_layout_orientation_forms_give_the_same_pose(tmp_path: Path) -> None:
+    R = Rotation.from_euler("zyx", [30, -20, 10], degrees=True)
+    center = np.array([1.0, 2.0, 0.5])
+    o = posekit.Orientation.from_matrix(R.as_matrix())
+    forms = [
+        {
+            "nose": (center + 0.3 * R.as_matrix()[:, 0]).tolist(),
+            "side": (center + 0.2 * R.as_matrix()[:, 1] + 0.05 * R.as_matrix()[:, 0]).tolist(),
+        },
+        {"quat_xyzw": R.as_quat().tolist()},
+        {"abdfgh": o.abdfgh.tolist()},
+    ]
+    (tmp_path / "a.yaml").write_text(
+        yaml.safe_dump({"size": 0.1, "tags": [{"id": 1, "center": center.tolist(), **forms[0]}]})
+    )
+    (tmp_path / "b.json").write_text(
+        json.dumps({"size": 0.1, "tags": [{"id": 1, "center": center.tolist(), **forms[1]}]})
+    )
+    layouts = [
+        Layout.from_file(tmp_path / "a.yaml"),
+        Layout.from_file(tmp_path / "b.json"),
+        Layout.from_dict({"size": 0.1, "tags": [{"id": 1, "center": center.tolist(), **forms[2]}]}),
+    ]
+    for layout in layouts:
+        tag = layout[("tag36h11", 1)]
+        np.testing.assert_allclose(tag.tag2world.R, R.as_matrix(), atol=1e-12)
+        np.testing.assert_allclose(tag.tag2world.t, center, atol=0)
+    again = Layout.from_dict(layouts[0].as_dict())
+    np.testing.assert_allclose(again[("tag36h11", 1)].tag2world.R, R.as_matrix(), atol=1e-12)
+    corners = layouts[0][("tag36h11", 1)].corners_world()
+    np.testing.assert_allclose(corners[1] - corners[0], 0.1 * R.as_matrix()[:, 0], atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("tags", "message"),
+    [
+        (
+            [{"id": 1, "center": [0, 0, 0], "quat_xyzw": [0, 0, 0, 1]}] * 2,
+            "duplicate tag tag36h11 id 1",
+        ),
+        ([{"id": 1, "center": [0, 0, 0], "nose": [1, 0, 0], "side": [2, 0, 0]}], "parallel"),
+        (
+            [{"id": 1, "family": "tag99h1", "center": [0, 0, 0], "quat_xyzw": [0, 0, 0, 1]}],
+            "tag99h1",
+        ),
+        ([{"id": 1, "quat_xyzw": [0, 0, 0, 1]}], "expected 'center' to be 3 finite numbers"),
+        (
+            [
+                {
+                    "id": 1,
+                    "center": [0, 0, 0],
+                    "quat_xyzw": [0, 0, 0, 1],
+                    "abdfgh": [1, 0, 1, 0, 1, 0],
+                }
+            ],
+            "exactly one of",
+        ),
+        ([{"id": 1, "center": [0, 0, 0], "nose": [1, 0, 0]}], "expected 'side'"),
+        ([{"id": "x", "center": [0, 0, 0], "quat_xyzw": [0, 0, 0, 1]}], "integer 'id'"),
+        ([{"id": 1, "size": -1, "center": [0, 0, 0], "quat_xyzw": [0, 0, 0, 1]}], "'size'"),
+    ],
+)
+def test_malformed_layouts_name_file_tag_and_reason(
+    tmp_path: Path, tags: list, message: str
+) -> None:
+    path = tmp_path / "layout.yaml"
+    path.write_text(yaml.safe_dump({"size": 0.16, "tags": tags}))
+    with pytest.raises(LayoutError, match=r"layout\.yaml: tags\[\d\]") as info:
+        Layout.from_file(path)
+    assert message in str(info.value)
+
+
+def test_unreadable_layout_files(tmp_path: Path) -> None:
+    with pytest.raises(LayoutError, match="no such layout file"):
+        Layout.from_file(tmp_path / "none.yaml")
+    (tmp_path / "bad.json").write_text("{")
+    with pytest.raises(LayoutError, match=r"bad\.json: not valid JSON"):
+        Layout.from_file(tmp_path / "bad.json")
+    (tmp_path / "list.yaml").write_text("- 1\n")
+    with pytest.raises(LayoutError, match="list under 'tags'"):
+        Layout.from_file(tmp_path / "list.yaml")
+
+
+def test_joint_pose_from_a_board_beats_every_single_tag() -> None:
+    layout = board()
+    image, camera = render(layout)
+    detections = posekit.detect(image, camera=camera, tag_size=0.16)
+    located = locate_camera(detections, camera, layout)
+    assert sorted(i for _f, i in located.used) == list(range(6)) and located.dropped == ()
+    rotation = np.degrees(angle_between(located.cam2world.R, CAM2WORLD.R))
+    position = np.linalg.norm(located.cam2world.t - CAM2WORLD.t)
+    singles = []
+    for det in detections:
+        cam2world = layout[(det.family, det.id)].tag2world * det.pose.cam2tag
+        singles.append(np.degrees(angle_between(cam2world.R, CAM2WORLD.R)))
+    assert rotation < 0.05 and position < 0.003, (rotation, position)
+    assert rotation < min(singles)
+    assert max(located.residuals_px.values()) < 0.1
+    sigmas = np.concatenate([located.rotation_sigma_deg, located.position_sigma])
+    assert np.isfinite(sigmas).all() and (sigmas > 0).all()
+    assert (located.rotation_sigma_deg < 0.05).all() and (located.position_sigma < 0.005).all()
+    # The camera looks into the wall: its nose (optical axis) points down the world's -z.
+    f = located.orientation.abdfgh[3]
+    assert f < -0.9
+
+
+def test_a_moved_tag_is_dropped_and_named() -> None:
+    layout = board()
+    image, camera = render(layout, moved={4: np.array([0.0, 0.2, 0.0])}, seed=3)
+    detections = posekit.detect(image, camera=camera, tag_size=0.16)
+    located = locate_camera(detections, camera, layout)
+    assert located.dropped == (("tag36h11", 4),)
+    assert ("tag36h11", 4) not in located.used and len(located.used) == 5
+    assert np.degrees(angle_between(located.cam2world.R, CAM2WORLD.R)) < 0.05
+    assert np.linalg.norm(located.cam2world.t - CAM2WORLD.t) < 0.003
+
+
+def test_no_layout_tag_seen_is_an_error() -> None:
+    layout = board(ids=range(100, 106))
+    image, camera = render(board())
+    detections = posekit.detect(image, camera=camera, tag_size=0.16)
+    with pytest.raises(posekit.InvalidInputError, match="at least one detection"):
+        locate_camera(detections, camera, layout)
+
+
+def test_body_orientation_from_three_tag_positions() -> None:
+    """Three tags 0.5 m apart on one rigid body at 3 m; the body's axes from their centres."""
+    body2cam = Transform(
+        np.diag([1.0, -1.0, -1.0])
+        @ Rotation.from_euler("xyz", [20, 25, 10], degrees=True).as_matrix(),
+        [0.1, 0.05, 3.0],
+    )
+    on_body = {0: [0.0, 0.0, 0.0], 1: [0.5, 0.0, 0.0], 2: [0.0, 0.5, 0.0]}
+    specs = []
+    for i, point in on_body.items():
+        tag2cam = body2cam * Transform(np.eye(3), np.array(point) - [0.25, 0.25, 0.0])
+        specs.append(TagSpec("tag36h11", i, 0.16, as_mat3(tag2cam.R), as_vec3(tag2cam.t)))
+    spec = SceneSpec(1280, 720, CAMERA, tuple(specs), seed=4, blur_sigma=0.8, noise_sigma=3.0)
+    image, _ = render_scene(spec)
+    detections = posekit.detect(image, camera=spec.camera_model(), tag_size=0.16)
+    orientation = body_orientation(detections, origin=0, nose=1, side=2)
+    error = np.degrees(angle_between(orientation.as_matrix(), body2cam.R))
+    assert error < 0.5
+    per_tag = [np.degrees(angle_between(d.pose.tag2cam.R, body2cam.R)) for d in detections]
+    assert len(per_tag) == 3
+    with pytest.raises(posekit.InvalidInputError, match=r"side \(id 9\)"):
+        body_orientation(detections, origin=0, nose=1, side=9)
