@@ -14,11 +14,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import yaml
 
 from posekit.errors import InvalidInputError, PosekitError
-from posekit.families import get_family
+from posekit.families import get_family, opencv_dictionary
 from posekit.orientation import Orientation
 from posekit.pose import tag_object_points
 from posekit.transform import Transform
@@ -92,8 +93,12 @@ class Layout:
         ``family`` and ``size`` at the top are defaults for the tags. Each tag gives ``center``
         and one of: ``nose`` and ``side`` (world points), ``quat_xyzw``, ``abdfgh``.
         """
+        if isinstance(data, Mapping) and isinstance(data.get("board"), Mapping):
+            return cls.from_board(**_board_arguments(data["board"], source), source=source)
         if not isinstance(data, Mapping) or not isinstance(data.get("tags"), list):
-            raise LayoutError(f"{source}: expected a mapping with a list under 'tags'.")
+            raise LayoutError(
+                f"{source}: expected a mapping with a list under 'tags' (or a 'board')."
+            )
         tags: dict[TagKey, LayoutTag] = {}
         for index, entry in enumerate(data["tags"]):
             tag = _read_tag(entry, data, f"{source}: tags[{index}]")
@@ -104,6 +109,51 @@ class Layout:
             tags[tag.key] = tag
         if not tags:
             raise LayoutError(f"{source}: expected at least one tag, got none.")
+        return cls(tags, source)
+
+    @classmethod
+    def from_board(
+        cls,
+        *,
+        kind: str,
+        family: str,
+        size: tuple[int, int],
+        marker_length: float,
+        spacing: float,
+        first_id: int = 0,
+        source: str = "<board>",
+    ) -> Layout:
+        """An OpenCV board from its parameters, in OpenCV's board frame.
+
+        ``kind`` is ``"grid"`` (``cv2.aruco.GridBoard(size, marker_length, spacing)``: markers
+        across and down, the gap between markers) or ``"charuco"``
+        (``cv2.aruco.CharucoBoard(size, spacing, marker_length)``: squares across and down,
+        the square's side). The world frame is the board's: origin at its top-left, x right,
+        y down, z into the board. Marker ids start at ``first_id``.
+        """
+        fam = get_family(family)
+        dictionary = opencv_dictionary(fam)
+        board: Any
+        if kind == "grid":
+            count = size[0] * size[1]
+            ids = np.arange(first_id, first_id + count, dtype=np.int32)
+            board = cv2.aruco.GridBoard(size, marker_length, spacing, dictionary, ids)
+        elif kind == "charuco":
+            count = (size[0] * size[1]) // 2
+            ids = np.arange(first_id, first_id + count, dtype=np.int32)
+            board = cv2.aruco.CharucoBoard(size, spacing, marker_length, dictionary, ids)
+        else:
+            raise LayoutError(f"{source}: expected board type 'grid' or 'charuco', got {kind!r}.")
+        tags: dict[TagKey, LayoutTag] = {}
+        markers = np.asarray(board.getIds()).ravel()
+        for marker, points in zip(markers, board.getObjPoints(), strict=True):
+            # OpenCV's corners as it draws the marker, turned to the family's upright order.
+            c = np.roll(np.asarray(points, dtype=np.float64).reshape(4, 3), -fam.opencv_turns, 0)
+            x, y = c[1] - c[0], c[0] - c[3]
+            side = float(np.linalg.norm(x))  # OpenCV keeps board points in float32
+            R = np.column_stack([x / side, y / side, np.cross(x, y) / side**2])
+            key = (fam.name, int(marker))
+            tags[key] = LayoutTag(fam.name, int(marker), marker_length, Transform(R, c.mean(0)))
         return cls(tags, source)
 
     def as_dict(self) -> dict[str, Any]:
@@ -123,6 +173,38 @@ class Layout:
                 }
             )
         return {"tags": out}
+
+
+def _board_arguments(board: Mapping[str, Any], source: str) -> dict[str, Any]:
+    """``from_board``'s arguments from a layout file's ``board`` mapping."""
+    where = f"{source}: board"
+    kind = str(board.get("type", ""))
+    try:
+        if kind == "grid":
+            size = (int(board["markers_x"]), int(board["markers_y"]))
+            spacing = float(board["separation"])
+        elif kind == "charuco":
+            size = (int(board["squares_x"]), int(board["squares_y"]))
+            spacing = float(board["square_length"])
+        else:
+            raise LayoutError(f"{where}: expected 'type' to be 'grid' or 'charuco', got {kind!r}.")
+        arguments: dict[str, Any] = {
+            "kind": kind,
+            "family": str(board["dictionary"]),
+            "size": size,
+            "marker_length": float(board["marker_length"]),
+            "spacing": spacing,
+            "first_id": int(board.get("first_id", 0)),
+        }
+    except (KeyError, TypeError, ValueError) as exc:
+        raise LayoutError(f"{where}: missing or non-numeric field ({exc}).") from exc
+    if min(size) < 1 or not (arguments["marker_length"] > 0 and spacing > 0):
+        raise LayoutError(f"{where}: expected positive counts and lengths.")
+    try:
+        get_family(arguments["family"])
+    except InvalidInputError as exc:
+        raise LayoutError(f"{where}: {exc}") from exc
+    return arguments
 
 
 def _vector(entry: Mapping[str, Any], key: str, length: int, where: str) -> FloatArray:

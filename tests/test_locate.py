@@ -201,3 +201,92 @@ def test_body_orientation_from_three_tag_positions() -> None:
     assert len(per_tag) == 3
     with pytest.raises(posekit.InvalidInputError, match=r"side \(id 9\)"):
         body_orientation(detections, origin=0, nose=1, side=9)
+
+
+@pytest.mark.parametrize(("dictionary", "turns"), [("DICT_6X6_250", 0), ("DICT_APRILTAG_36h11", 2)])
+def test_grid_board_layout_matches_opencvs_board(dictionary: str, turns: int) -> None:
+    import cv2
+
+    layout = Layout.from_dict(
+        {
+            "board": {
+                "type": "grid",
+                "dictionary": dictionary,
+                "markers_x": 4,
+                "markers_y": 3,
+                "marker_length": 0.1,
+                "separation": 0.03,
+                "first_id": 5,
+            }
+        }
+    )
+    family = posekit.get_family(dictionary).name
+    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary))
+    board = cv2.aruco.GridBoard((4, 3), 0.1, 0.03, d, np.arange(5, 17, dtype=np.int32))
+    assert len(layout) == 12
+    for marker, points in zip(board.getIds().ravel(), board.getObjPoints(), strict=True):
+        expected = np.roll(np.asarray(points, dtype=np.float64), -turns, axis=0)
+        tag = layout[(family, int(marker))]
+        np.testing.assert_allclose(tag.corners_world(), expected, atol=1e-7)
+        assert tag.size == 0.1
+
+
+def test_located_board_pose_agrees_with_opencvs_own_board_solve() -> None:
+    import cv2
+
+    layout = Layout.from_dict(
+        {
+            "board": {
+                "type": "grid",
+                "dictionary": "DICT_6X6_250",
+                "markers_x": 3,
+                "markers_y": 2,
+                "marker_length": 0.12,
+                "separation": 0.04,
+            }
+        }
+    )
+    board2cam = Transform(
+        Rotation.from_euler("xyz", [15, -10, 5], degrees=True).as_matrix(), [-0.2, -0.1, 1.8]
+    )
+    image, camera = render(layout, board2cam.inv())
+    detections = posekit.detect(
+        image, families=("DICT_6X6_250",), backend="aruco", camera=camera, tag_size=0.12
+    )
+    located = locate_camera(detections, camera, layout)
+    assert len(located.used) == 6
+    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_6X6_250)
+    board = cv2.aruco.GridBoard((3, 2), 0.12, 0.04, d)
+    corners, ids, _ = cv2.aruco.ArucoDetector(d).detectMarkers(image)
+    obj, img = board.matchImagePoints(corners, ids)
+    _ok, rvec, tvec = cv2.solvePnP(obj, img, camera.K, camera.dist)
+    opencv = Transform.from_rvec_tvec(rvec, tvec)
+    ours = located.cam2world.inv()
+    # The same board frame as OpenCV's (OpenCV's corners, without sub-pixel refinement by
+    # default, put its own solve about 0.6 deg and 6 mm off here).
+    assert np.degrees(angle_between(ours.R, opencv.R)) < 1.0
+    assert np.linalg.norm(ours.t - opencv.t) < 0.01
+    assert np.degrees(angle_between(ours.R, board2cam.R)) < 0.05
+    assert np.linalg.norm(ours.t - board2cam.t) < 0.002
+    # And ours is the nearer to the truth.
+    assert angle_between(ours.R, board2cam.R) <= angle_between(opencv.R, board2cam.R)
+
+
+def test_malformed_board_is_refused() -> None:
+    with pytest.raises(LayoutError, match="board: expected 'type'"):
+        Layout.from_dict({"board": {"type": "hex"}}, source="b.yaml")
+    with pytest.raises(LayoutError, match="board: missing or non-numeric"):
+        Layout.from_dict({"board": {"type": "grid", "dictionary": "DICT_4X4_50"}})
+    with pytest.raises(LayoutError, match="DICT_9X9"):
+        Layout.from_dict(
+            {
+                "board": {
+                    "type": "grid",
+                    "dictionary": "DICT_9X9",
+                    "markers_x": 2,
+                    "markers_y": 2,
+                    "marker_length": 0.1,
+                    "separation": 0.01,
+                }
+            }
+        )
