@@ -14,6 +14,7 @@ from posekit.batch import DetectorConfig, expand_inputs
 from posekit.camera import Camera
 from posekit.errors import PosekitError
 from posekit.image import load_image
+from posekit.layout import Layout
 
 CAMERA_HELP = (
     "no camera given: pass --camera FILE (OpenCV YAML/XML/JSON, ROS camera_info YAML, or JSON "
@@ -51,6 +52,11 @@ def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--sizes", metavar="FILE", help='YAML/JSON mapping of id (or "family:id") to size in metres'
+    )
+    parser.add_argument(
+        "--layout",
+        metavar="FILE",
+        help="tag layout (docs/layouts.md): adds one camera record per image",
     )
     parser.add_argument(
         "--family",
@@ -125,12 +131,20 @@ def detector_config(args: argparse.Namespace) -> DetectorConfig:
         if args.backend != "apriltag":
             raise UsageError("--decimate applies to the apriltag backend only.")
         options["decimate"] = args.decimate
+    layout = Layout.from_file(args.layout) if args.layout else None
+    # A layout's tags have their sizes; a sizes file may still override them.
+    sizes: dict[Any, float] = {t.key: t.size for t in layout} if layout is not None else {}
+    sizes.update(_read_sizes(args.sizes) if args.sizes else {})
+    families = tuple(args.family or ())
+    if layout is not None and not families:
+        families = tuple(sorted({tag.family for tag in layout}))
     return DetectorConfig(
-        families=tuple(args.family or ("tag36h11",)),
+        families=families or ("tag36h11",),
         backend=args.backend,
         camera=camera,
         tag_size=args.tag_size,
-        tag_sizes=_read_sizes(args.sizes) if args.sizes else None,
+        tag_sizes=sizes or None,
         refine=not args.no_refine,
         options=options,
+        layout=layout,
     )

@@ -7,7 +7,7 @@ import sys
 from typing import Any
 
 from posekit.batch import detect_files
-from posekit_cli.common import add_detector_arguments, detector_config, warn
+from posekit_cli.common import UsageError, add_detector_arguments, detector_config, warn
 
 EXAMPLE = """example:
   posekit detect photos/ --camera camera.yaml --tag-size 0.16 --out poses.jsonl
@@ -30,6 +30,8 @@ def add_parser(commands: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.layout and args.format == "csv":
+        raise UsageError("--layout writes camera records, which need --format jsonl.")
     config = detector_config(args)
     summary = detect_files(
         inputs=args.paths,

@@ -30,7 +30,9 @@ from posekit.detect import Detector
 from posekit.draw import annotate
 from posekit.errors import PosekitError
 from posekit.image import load_image
-from posekit.records import RecordWriter, detection_record
+from posekit.layout import Layout
+from posekit.locate import CameraLocation, locate_camera
+from posekit.records import SCHEMA, RecordWriter, camera_record, detection_record
 
 __all__ = [
     "IMAGE_SUFFIXES",
@@ -62,6 +64,7 @@ class DetectorConfig:
     tag_sizes: Mapping[Any, float] | None = None
     refine: bool = True
     options: Mapping[str, Any] = field(default_factory=dict)
+    layout: Layout | None = None  # with a camera: one camera record per image (locate_camera)
 
     def build(self) -> Detector:
         return Detector(
@@ -136,6 +139,7 @@ def _init_worker(config: DetectorConfig, annotate_dir: str | None) -> None:
     cv2.setNumThreads(1)
     _WORKER["detector"] = config.build()
     _WORKER["camera"] = config.camera
+    _WORKER["layout"] = config.layout
     _WORKER["annotate_dir"] = annotate_dir
 
 
@@ -145,18 +149,40 @@ def _process(unit: _Unit) -> UnitResult:
         image = unit.image if unit.image is not None else load_image(unit.source)
         detections = detector.detect(image)
         records = tuple(detection_record(unit.source, unit.frame, d) for d in detections)
+        located = _locate(detections)
+        if located is not None:
+            records += (camera_record(unit.source, unit.frame, located),)
         out_dir = _WORKER["annotate_dir"]
         if out_dir is not None:
             target = Path(out_dir) / unit.name
             target.parent.mkdir(parents=True, exist_ok=True)
             drawn = annotate(
-                image if image.dtype == np.uint8 else _to8(image), detections, _WORKER["camera"]
+                image if image.dtype == np.uint8 else _to8(image),
+                detections,
+                _WORKER["camera"],
+                world2cam=None if located is None else located.cam2world.inv(),
+                world_axis_length=_world_axis_length(_WORKER["layout"]),
             )
             if not cv2.imwrite(str(target), drawn):
                 raise PosekitError(f"{target}: could not write the annotated image.")
         return UnitResult(unit.source, unit.frame, records)
     except (PosekitError, OSError, cv2.error) as exc:
         return UnitResult(unit.source, unit.frame, error=_name_input(unit, str(exc)))
+
+
+def _locate(detections: list[Any]) -> CameraLocation | None:
+    """The camera in the layout's world, when a layout is given and one of its tags is seen."""
+    layout: Layout | None = _WORKER["layout"]
+    camera: Camera | None = _WORKER["camera"]
+    if layout is None or camera is None:
+        return None
+    if not any((d.family, d.id) in layout for d in detections):
+        return None
+    return locate_camera(detections, camera, layout)
+
+
+def _world_axis_length(layout: Layout | None) -> float:
+    return 0.0 if layout is None else 1.5 * max(tag.size for tag in layout)
 
 
 def _name_input(unit: _Unit, message: str) -> str:
@@ -332,7 +358,7 @@ def _drive(
                 summary.failures.append((result.source, result.error))
                 warn(f"warning: {result.error}")
             else:
-                summary.tags += len(result.records)
+                summary.tags += sum(r["schema"] == SCHEMA for r in result.records)
                 writer.write(result.records)
             if bar is not None:
                 bar.update(1)

@@ -49,12 +49,18 @@ def draw_axes(
 
 
 def annotate(
-    image: npt.NDArray[np.uint8], detections: list[Detection], camera: Camera | None = None
+    image: npt.NDArray[np.uint8],
+    detections: list[Detection],
+    camera: Camera | None = None,
+    *,
+    world2cam: Transform | None = None,
+    world_axis_length: float = 0.0,
 ) -> npt.NDArray[np.uint8]:
     """A BGR copy of ``image`` with every detection drawn.
 
     Tag outlines, a dot on corner 0 (the printed top-left), the id, and where a pose is known
     the tag's axes (length tag size / 2) and a label with the distance and theta/phi/psi.
+    With ``world2cam`` (a layout's camera pose), the world frame's axes too, drawn thicker.
     """
     if image.ndim == 2:
         canvas = np.asarray(cv2.cvtColor(image, cv2.COLOR_GRAY2BGR), dtype=np.uint8)
@@ -63,6 +69,8 @@ def annotate(
     else:
         canvas = image.copy()
     thickness, font = _scale(canvas)
+    if world2cam is not None and camera is not None and world_axis_length > 0:
+        draw_axes(canvas, world2cam, camera, world_axis_length, 2 * thickness)
     for det in detections:
         quad = np.round(det.corners * 16).astype(np.int32).reshape(-1, 1, 2)
         cv2.polylines(canvas, [quad], True, _OUTLINE, thickness, cv2.LINE_AA, shift=4)

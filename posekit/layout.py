@@ -29,6 +29,12 @@ __all__ = ["Layout", "LayoutError", "LayoutTag"]
 
 TagKey = tuple[str, int]
 
+#: FRC's field tags (2024 on): family and the black square's side, 6.5 inches.
+WPILIB_FAMILY = "tag36h11"
+WPILIB_TAG_SIZE = 0.1651
+#: Columns: posekit's tag axes (right, up, out) in a WPILib tag pose (X out, Y right, Z up).
+_WPILIB = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+
 
 class LayoutError(PosekitError, ValueError):
     """A layout file or mapping that cannot be used; the message names the file and tag."""
@@ -95,6 +101,8 @@ class Layout:
         """
         if isinstance(data, Mapping) and isinstance(data.get("board"), Mapping):
             return cls.from_board(**_board_arguments(data["board"], source), source=source)
+        if isinstance(data, Mapping) and "field" in data and isinstance(data.get("tags"), list):
+            return cls.from_wpilib(data, source=source)
         if not isinstance(data, Mapping) or not isinstance(data.get("tags"), list):
             raise LayoutError(
                 f"{source}: expected a mapping with a list under 'tags' (or a 'board')."
@@ -154,6 +162,46 @@ class Layout:
             R = np.column_stack([x / side, y / side, np.cross(x, y) / side**2])
             key = (fam.name, int(marker))
             tags[key] = LayoutTag(fam.name, int(marker), marker_length, Transform(R, c.mean(0)))
+        return cls(tags, source)
+
+    @classmethod
+    def from_wpilib(
+        cls,
+        data: Mapping[str, Any],
+        *,
+        family: str = WPILIB_FAMILY,
+        size: float = WPILIB_TAG_SIZE,
+        source: str = "<wpilib>",
+    ) -> Layout:
+        """WPILib's ``AprilTagFieldLayout`` JSON: ``{"tags": [{"ID", "pose": {"translation":
+        {"x", "y", "z"}, "rotation": {"quaternion": {"W", "X", "Y", "Z"}}}}], "field": ...}``.
+
+        The world is WPILib's field frame (NWU, metres). A WPILib tag pose has a zero rotation
+        for a tag upright and facing +x: its X is the face normal, Y the printed right, Z up.
+        posekit's tag frame (x right, y up, z out of the face) is that frame's (Y, Z, X).
+        The JSON carries neither family nor size: FRC's are tag36h11 and 6.5 in (0.1651 m).
+        """
+        tags: dict[TagKey, LayoutTag] = {}
+        fam = get_family(family).name
+        for index, entry in enumerate(data["tags"]):
+            where = f"{source}: tags[{index}]"
+            try:
+                marker = int(entry["ID"])
+                move = entry["pose"]["translation"]
+                turn = entry["pose"]["rotation"]["quaternion"]
+                centre = np.array([move["x"], move["y"], move["z"]], dtype=np.float64)
+                quat = np.array([turn["X"], turn["Y"], turn["Z"], turn["W"]], dtype=np.float64)
+                pose = Orientation.from_quat(quat).as_matrix()
+            except (KeyError, TypeError, ValueError) as exc:
+                raise LayoutError(
+                    f"{where}: expected 'ID' and 'pose' with 'translation' x, y, z and "
+                    f"'rotation' 'quaternion' W, X, Y, Z ({type(exc).__name__}: {exc})."
+                ) from exc
+            if (fam, marker) in tags:
+                raise LayoutError(f"{where}: duplicate tag {fam} id {marker}.")
+            tags[(fam, marker)] = LayoutTag(fam, marker, size, Transform(pose @ _WPILIB, centre))
+        if not tags:
+            raise LayoutError(f"{source}: expected at least one tag, got none.")
         return cls(tags, source)
 
     def as_dict(self) -> dict[str, Any]:

@@ -11,11 +11,22 @@ from typing import Any, TextIO
 import numpy as np
 
 from posekit.detection import Detection
+from posekit.locate import CameraLocation
 
-__all__ = ["CSV_COLUMNS", "SCHEMA", "RecordWriter", "detection_record", "flatten_record"]
+__all__ = [
+    "CAMERA_SCHEMA",
+    "CSV_COLUMNS",
+    "SCHEMA",
+    "RecordWriter",
+    "camera_record",
+    "detection_record",
+    "flatten_record",
+]
 
 #: Name and version of the record schema; bumped on any incompatible change.
 SCHEMA = "posekit.detection/1"
+#: The camera record written per image with ``--layout``.
+CAMERA_SCHEMA = "posekit.camera/1"
 
 
 def _round(values: Any, digits: int = 9) -> Any:
@@ -68,6 +79,32 @@ def detection_record(image: str, frame: int | None, det: Detection) -> dict[str,
             },
         }
     return record
+
+
+def camera_record(image: str, frame: int | None, located: CameraLocation) -> dict[str, Any]:
+    """One JSON-ready record of the camera's pose in a layout's world frame."""
+    c2w = located.cam2world
+    theta, phi, psi = located.orientation.as_angles(degrees=True)
+    return {
+        "schema": CAMERA_SCHEMA,
+        "image": image,
+        "frame": frame,
+        "cam2world": {
+            "R": _round(c2w.R, 12),
+            "t": _round(c2w.t, 9),
+            "rvec": _round(c2w.rvec, 12),
+            "quat_xyzw": _round(c2w.quat, 12),
+        },
+        "rotation_sigma_deg": _round(located.rotation_sigma_deg, 9),
+        "position_sigma": _round(located.position_sigma, 9),
+        "abdfgh": _round(located.orientation.abdfgh, 12),
+        "theta_deg": float(theta),
+        "phi_deg": float(phi),
+        "psi_deg": float(psi),
+        "tags_used": [f"{f}:{i}" for f, i in located.used],
+        "tags_dropped": [f"{f}:{i}" for f, i in located.dropped],
+        "residuals_px": {f"{f}:{i}": round(v, 6) for (f, i), v in located.residuals_px.items()},
+    }
 
 
 CSV_COLUMNS = (
@@ -134,6 +171,8 @@ class RecordWriter:
 
     def write(self, records: Iterable[dict[str, Any]]) -> None:
         for record in records:
+            if self._csv is not None and record.get("schema") != SCHEMA:
+                continue  # CSV rows are detections; camera records need JSON Lines
             if self._csv is not None:
                 self._csv.writerow(flatten_record(record))
             else:

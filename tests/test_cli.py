@@ -382,3 +382,41 @@ def test_detect_library_call_matches_the_command(dataset: Path) -> None:
 def test_render_helper_is_deterministic() -> None:
     spec, image, _ = scene(tag_spec())
     assert np.array_equal(render_scene(spec)[0], image)
+
+
+def test_layout_adds_one_camera_record_per_image_and_world_axes(tmp_path: Path) -> None:
+    from tests.test_locate import CAM2WORLD, board, render
+
+    layout = board()
+    image, camera = render(layout)
+    cv2.imwrite(str(tmp_path / "wall.png"), image)
+    camera.to_file(tmp_path / "camera.yaml")
+    (tmp_path / "layout.json").write_text(json.dumps(layout.as_dict()))
+    args = (
+        tmp_path / "wall.png",
+        "--camera",
+        tmp_path / "camera.yaml",
+        "--tag-size",
+        "0.16",
+        "--layout",
+        tmp_path / "layout.json",
+        "--quiet",
+    )
+    done = run("detect", *args)
+    assert done.returncode == 0, done.stderr
+    found = records(done.stdout)
+    cameras = [r for r in found if r["schema"] == "posekit.camera/1"]
+    assert len(cameras) == 1 and len(found) == 7
+    (cam,) = cameras
+    assert np.linalg.norm(np.array(cam["cam2world"]["t"]) - CAM2WORLD.t) < 0.003
+    assert len(cam["tags_used"]) == 6 and cam["tags_dropped"] == []
+    assert all(0 < s < 0.05 for s in cam["rotation_sigma_deg"])
+    as_csv = run("detect", *args, "--format", "csv")
+    assert as_csv.returncode == 2 and "--format jsonl" in as_csv.stderr
+    drawn = run("annotate", *args, "--out-dir", tmp_path / "out")
+    assert drawn.returncode == 0, drawn.stderr
+    picture = cv2.imread(str(tmp_path / "out" / "wall.png")).astype(int)
+    ends = axis_endpoints(CAM2WORLD.inv(), camera, 1.5 * 0.16)
+    for axis, color in enumerate(((0, 0, 255), (0, 255, 0))):  # world x, y (z looks at us)
+        x, y = np.round(ends[0] + 0.7 * (ends[axis + 1] - ends[0])).astype(int)
+        assert np.abs(picture[y, x] - color).max() < 80, (axis, picture[y, x])

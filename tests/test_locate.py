@@ -290,3 +290,42 @@ def test_malformed_board_is_refused() -> None:
                 }
             }
         )
+
+
+def test_wpilib_field_layout_tags_face_where_wpilib_says() -> None:
+    yaw = Rotation.from_euler("z", 180, degrees=True).as_quat()  # x, y, z, w
+    field = {
+        "tags": [
+            {
+                "ID": 4,
+                "pose": {
+                    "translation": {"x": 16.5, "y": 5.5, "z": 1.45},
+                    "rotation": {
+                        "quaternion": {"W": yaw[3], "X": yaw[0], "Y": yaw[1], "Z": yaw[2]}
+                    },
+                },
+            },
+            {
+                "ID": 7,
+                "pose": {
+                    "translation": {"x": 0.0, "y": 4.0, "z": 1.45},
+                    "rotation": {"quaternion": {"W": 1.0, "X": 0.0, "Y": 0.0, "Z": 0.0}},
+                },
+            },
+        ],
+        "field": {"length": 16.54, "width": 8.21},
+    }
+    layout = Layout.from_dict(field, source="field.json")
+    red = layout[("tag36h11", 4)]
+    assert red.size == pytest.approx(0.1651)
+    # On the red wall, facing the field (-x); upright; printed right is the viewer's right.
+    np.testing.assert_allclose(red.tag2world.R[:, 2], [-1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(red.tag2world.R[:, 1], [0, 0, 1], atol=1e-12)
+    np.testing.assert_allclose(red.tag2world.R[:, 0], [0, -1, 0], atol=1e-12)
+    np.testing.assert_allclose(red.tag2world.t, [16.5, 5.5, 1.45])
+    blue = layout[("tag36h11", 7)]
+    np.testing.assert_allclose(blue.tag2world.R[:, 2], [1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(blue.tag2world.R[:, 0], [0, 1, 0], atol=1e-12)
+    bad = {"tags": [{"ID": 1, "pose": {"translation": {"x": 0}}}], "field": {}}
+    with pytest.raises(LayoutError, match=r"field\.json: tags\[0\]: expected 'ID' and 'pose'"):
+        Layout.from_dict(bad, source="field.json")
