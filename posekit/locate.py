@@ -20,7 +20,7 @@ from posekit.detection import Detection
 from posekit.errors import InvalidInputError
 from posekit.layout import Layout, TagKey
 from posekit.orientation import Orientation
-from posekit.pose import TagPose, estimate_pose
+from posekit.pose import TagPose, estimate_pose, refine_lm
 from posekit.transform import Transform
 from posekit.validation import FloatArray
 
@@ -164,16 +164,7 @@ def _refine(
     chosen: Sequence[tuple[TagKey, FloatArray, FloatArray, Detection]],
 ) -> Transform:
     world, ideal = _stack(chosen)
-    rvec, tvec = cv2.solvePnPRefineLM(
-        world,
-        ideal,
-        camera.K,
-        None,
-        world2cam.rvec.reshape(3, 1).copy(),
-        world2cam.t.reshape(3, 1).copy(),
-        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-12),
-    )
-    return Transform.from_rvec_tvec(rvec, tvec)
+    return refine_lm(world, ideal, camera, world2cam, iterations=100)
 
 
 def _covariance(

@@ -121,6 +121,23 @@ def _rms_error(camera: Camera, tag2cam: Transform, obj: FloatArray, pixels: Floa
     return float(np.sqrt(((projected - pixels) ** 2).sum(axis=1).mean()))
 
 
+def refine_lm(
+    points: FloatArray, ideal: FloatArray, camera: Camera, start: Transform, iterations: int = 50
+) -> Transform:
+    """Levenberg-Marquardt on the reprojection error of ``points`` (N, 3) in the source frame
+    against undistorted pixels ``ideal`` (N, 2), from ``start`` (source to camera)."""
+    rvec, tvec = cv2.solvePnPRefineLM(
+        np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 1, 3),
+        np.ascontiguousarray(ideal, dtype=np.float64).reshape(-1, 1, 2),
+        camera.K,
+        None,
+        start.rvec.reshape(3, 1).copy(),
+        start.t.reshape(3, 1).copy(),
+        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, iterations, 1e-12),
+    )
+    return Transform.from_rvec_tvec(rvec, tvec)
+
+
 def estimate_pose(detection: Detection, camera: Camera, tag_size: float) -> TagPose:
     """Estimate a tag's pose from its corners.
 
@@ -153,16 +170,7 @@ def estimate_pose(detection: Detection, camera: Camera, tag_size: float) -> TagP
         key=lambda s: s.reprojection_error,
     )
     best = solutions[0].tag2cam
-    rvec, tvec = cv2.solvePnPRefineLM(
-        obj,
-        ideal,
-        camera.K,
-        None,
-        best.rvec.reshape(3, 1).copy(),
-        best.t.reshape(3, 1).copy(),
-        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-12),
-    )
-    refined = Transform.from_rvec_tvec(rvec, tvec)
+    refined = refine_lm(obj, ideal, camera, best)
     error = _rms_error(camera, refined, obj, pixels)
     if error > solutions[0].reprojection_error:  # LM never makes it worse; keep IPPE's if so
         refined, error = best, solutions[0].reprojection_error
