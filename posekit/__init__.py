@@ -8,7 +8,7 @@ from posekit.detect import Detector, detect
 from posekit.detection import Detection
 from posekit.errors import CameraFileError, ImageError, InvalidInputError, PosekitError
 from posekit.families import FAMILIES, Family, get_family
-from posekit.layout import Layout, LayoutError, LayoutTag
+from posekit.layout import Body, Layout, LayoutError, LayoutTag
 from posekit.locate import CameraLocation, body_orientation, locate_camera
 from posekit.orientation import Orientation, angle_between, mixed_product
 from posekit.pose import PoseSolution, TagPose, estimate_pose
@@ -18,6 +18,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "FAMILIES",
+    "Body",
     "Camera",
     "CameraFileError",
     "CameraLocation",

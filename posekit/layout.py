@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +25,7 @@ from posekit.pose import tag_object_points
 from posekit.transform import Transform
 from posekit.validation import FloatArray
 
-__all__ = ["Layout", "LayoutError", "LayoutTag"]
+__all__ = ["Body", "Layout", "LayoutError", "LayoutTag"]
 
 TagKey = tuple[str, int]
 
@@ -58,12 +58,25 @@ class LayoutTag:
         return self.tag2world.apply(tag_object_points(self.size))
 
 
+@dataclass(frozen=True)
+class Body:
+    """A rigid body carrying three tags: its orientation follows from their positions
+    (``posekit.body_orientation``): nose direction from ``origin`` to ``nose``, roll from
+    ``side``."""
+
+    name: str
+    origin: int
+    nose: int
+    side: int
+
+
 @dataclass(frozen=True, eq=False)
 class Layout:
-    """Tags with known poses in one world frame."""
+    """Tags with known poses in one world frame, and bodies declared by three tag ids."""
 
     tags: Mapping[TagKey, LayoutTag]
     source: str = "<layout>"
+    bodies: Mapping[str, Body] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.tags)
@@ -115,9 +128,10 @@ class Layout:
                     f"{source}: tags[{index}]: duplicate tag {tag.family} id {tag.id}."
                 )
             tags[tag.key] = tag
-        if not tags:
-            raise LayoutError(f"{source}: expected at least one tag, got none.")
-        return cls(tags, source)
+        bodies = _read_bodies(data.get("bodies", []), source)
+        if not tags and not bodies:
+            raise LayoutError(f"{source}: expected at least one tag or body, got none.")
+        return cls(tags, source, bodies)
 
     @classmethod
     def from_board(
@@ -221,6 +235,29 @@ class Layout:
                 }
             )
         return {"tags": out}
+
+
+def _read_bodies(entries: Any, source: str) -> dict[str, Body]:
+    """``bodies: [{name, origin, nose, side}, ...]``: three distinct tag ids per body."""
+    if not isinstance(entries, list):
+        raise LayoutError(f"{source}: expected 'bodies' to be a list.")
+    bodies: dict[str, Body] = {}
+    for index, entry in enumerate(entries):
+        where = f"{source}: bodies[{index}]"
+        try:
+            body = Body(
+                str(entry["name"]), int(entry["origin"]), int(entry["nose"]), int(entry["side"])
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise LayoutError(
+                f"{where}: expected 'name' and integer tag ids 'origin', 'nose', 'side'."
+            ) from exc
+        if len({body.origin, body.nose, body.side}) != 3:
+            raise LayoutError(f"{where} ({body.name}): expected three different tag ids.")
+        if body.name in bodies:
+            raise LayoutError(f"{where}: duplicate body {body.name!r}.")
+        bodies[body.name] = body
+    return bodies
 
 
 def _board_arguments(board: Mapping[str, Any], source: str) -> dict[str, Any]:

@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation
 from posekit.camera import Camera
 from posekit.detection import Detection
 from posekit.errors import InvalidInputError
-from posekit.layout import Layout, TagKey
+from posekit.layout import Body, Layout, TagKey
 from posekit.orientation import Orientation
 from posekit.pose import TagPose, estimate_pose, refine_lm
 from posekit.transform import Transform
@@ -203,7 +203,12 @@ def _covariance(
 
 
 def body_orientation(
-    poses: Mapping[int, TagPose] | Sequence[Detection], *, origin: int, nose: int, side: int
+    poses: Mapping[int, TagPose] | Sequence[Detection],
+    *,
+    origin: int | None = None,
+    nose: int | None = None,
+    side: int | None = None,
+    body: Body | None = None,
 ) -> Orientation:
     """A rigid body's orientation in the camera frame from the positions of three of its tags.
 
@@ -215,8 +220,12 @@ def body_orientation(
     ----------
     poses : mapping of id to TagPose, or detections carrying poses
     origin, nose, side : int
-        Tag ids.
+        Tag ids; or ``body``, a :class:`~posekit.layout.Body` declared in a layout.
     """
+    if body is not None:
+        origin, nose, side = body.origin, body.nose, body.side
+    if origin is None or nose is None or side is None:
+        raise InvalidInputError("Expected origin, nose and side tag ids, or a body.")
     if isinstance(poses, Mapping):
         table: dict[int, TagPose] = dict(poses)
     else:

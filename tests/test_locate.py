@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -329,3 +330,32 @@ def test_wpilib_field_layout_tags_face_where_wpilib_says() -> None:
     bad = {"tags": [{"ID": 1, "pose": {"translation": {"x": 0}}}], "field": {}}
     with pytest.raises(LayoutError, match=r"field\.json: tags\[0\]: expected 'ID' and 'pose'"):
         Layout.from_dict(bad, source="field.json")
+
+
+def test_bodies_declared_in_a_layout() -> None:
+    layout = Layout.from_dict(
+        {"tags": [], "bodies": [{"name": "arm", "origin": 0, "nose": 1, "side": 2}]},
+        source="robot.yaml",
+    )
+    arm = layout.bodies["arm"]
+    assert (arm.origin, arm.nose, arm.side) == (0, 1, 2) and len(layout) == 0
+    # Poses that differ only in where the tag centres are (all else from one estimate).
+    camera = posekit.Camera.from_fov(640, 480, 60)
+    square = np.array([[300.0, 220.0], [340.0, 220.0], [340.0, 260.0], [300.0, 260.0]])
+    seed = posekit.estimate_pose(
+        posekit.Detection("tag36h11", 0, square, square.mean(0), 0, 1.0, "test"), camera, 0.1
+    )
+    centres = {0: [0.0, 0.0, 2.0], 1: [0.5, 0.0, 2.0], 2: [0.0, -0.5, 2.1]}
+    poses = {i: replace(seed, tag2cam=Transform(np.eye(3), t)) for i, t in centres.items()}
+    by_body = body_orientation(poses, body=arm)
+    by_ids = body_orientation(poses, origin=0, nose=1, side=2)
+    np.testing.assert_array_equal(by_body.as_matrix(), by_ids.as_matrix())
+    expected = posekit.Orientation.from_points([0.5, 0, 0], [0, -0.5, 0.1]).as_matrix()
+    np.testing.assert_allclose(by_body.as_matrix(), expected, atol=1e-15)
+    for bodies, message in (
+        ([{"name": "a", "origin": 1, "nose": 1, "side": 2}], "three different tag ids"),
+        ([{"origin": 1, "nose": 2, "side": 3}], "expected 'name'"),
+        ([{"name": "a", "origin": 1, "nose": 2, "side": 3}] * 2, "duplicate body 'a'"),
+    ):
+        with pytest.raises(LayoutError, match=rf"robot\.yaml: bodies\[\d\].*{message}"):
+            Layout.from_dict({"tags": [], "bodies": bodies}, source="robot.yaml")
