@@ -95,7 +95,7 @@ def covariance(renders: int) -> None:
     rng = np.random.default_rng(2)
     layout = board_layout(8, rng)
     cam2world = random_camera(rng)
-    inside_rot, inside_pos = [], []
+    inside_rot, inside_pos, errors, sigmas = [], [], [], []
     for seed in range(renders):
         image, camera = render(layout, cam2world, seed=1000 + seed)
         located = locate_camera(posekit.detect(image, camera=camera, tag_size=SIZE), camera, layout)
@@ -103,11 +103,19 @@ def covariance(renders: int) -> None:
         sigma = np.sqrt(np.diag(located.covariance))
         inside_rot.append(np.abs(rot) <= 2 * sigma[:3])
         inside_pos.append(np.abs(located.cam2world.t - cam2world.t) <= 2 * sigma[3:])
+        errors.append(np.concatenate([rot, located.cam2world.t - cam2world.t]))
+        sigmas.append(sigma)
     r, p = np.mean(inside_rot, axis=0), np.mean(inside_pos, axis=0)
     print(f"3. covariance over {renders} noisy renders of one 8-tag scene: share within 2 sigma")
     print(
         f"   rotation about x, y, z: {r.round(3).tolist()}; position x, y, z: "
         f"{p.round(3).tolist()} (about 0.95 expected)"
+    )
+    spread = np.std(errors, axis=0) / np.mean(sigmas, axis=0)
+    bias = np.mean(errors, axis=0) / np.std(errors, axis=0)
+    print(
+        f"   observed std / reported sigma per axis: {spread.round(2).tolist()}; "
+        f"mean error / std: {bias.round(2).tolist()}"
     )
 
 
