@@ -114,10 +114,12 @@ def locate_camera(
         )
     # Hypotheses: both IPPE solutions of every seen tag, as world2cam.
     hypotheses: list[Transform] = []
-    for key, _ideal, _world, det in obs:
+    source: list[int] = []  # which observation each hypothesis came from
+    for index, (key, _ideal, _world, det) in enumerate(obs):
         pose = estimate_pose(det, camera, layout[key].size)
         world2tag = layout[key].tag2world.inv()
         hypotheses += [solution.tag2cam * world2tag for solution in pose.solutions]
+        source += [index] * len(pose.solutions)
 
     def agreeing(world2cam: Transform) -> list[int]:
         return [
@@ -131,8 +133,10 @@ def locate_camera(
         total = sum(_rms(world2cam, camera, obs[i][2], obs[i][1]) for i in inliers)
         return len(inliers), -total
 
-    best = max(hypotheses, key=score)
-    used = agreeing(best) or [0]
+    chosen_index = max(range(len(hypotheses)), key=lambda i: score(hypotheses[i]))
+    best = hypotheses[chosen_index]
+    # No tag within the threshold (a poor calibration, say): keep the hypothesis's own tag.
+    used = agreeing(best) or [source[chosen_index]]
     for _ in range(2):  # refine on the agreeing tags, then re-check who agrees
         best = _refine(best, camera, [obs[i] for i in used])
         again = agreeing(best)
