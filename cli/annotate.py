@@ -7,7 +7,7 @@ import sys
 from typing import Any
 
 from posekit.batch import annotate_files
-from posekit_cli.common import add_detector_arguments, detector_config, warn
+from posekit_cli.common import add_detector_arguments, detector_config
 
 EXAMPLE = """example:
   posekit annotate photos/ --camera camera.yaml --tag-size 0.16 --out-dir annotated/"""
@@ -38,7 +38,6 @@ def run(args: argparse.Namespace) -> int:
         recursive=args.recursive,
         force=args.force,
         quiet=args.quiet,
-        warn=warn,
     )
     if not args.quiet:
         print(f"posekit annotate: {summary.line()}; written to {args.out_dir}", file=sys.stderr)

@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-from posekit.batch import DetectorConfig, expand_inputs
+from posekit.batch import DetectorConfig, expand_inputs, warn_stderr
 from posekit.camera import Camera
 from posekit.errors import PosekitError
 from posekit.image import load_image
@@ -21,11 +20,6 @@ CAMERA_HELP = (
     '{"fx", "fy", "cx", "cy", "dist", "width", "height"}), or --fov DEGREES for an approximate '
     "camera from the horizontal field of view"
 )
-
-
-def warn(message: str) -> None:
-    """Warnings go to stderr, with or without --quiet (which silences progress and summary)."""
-    print(message, file=sys.stderr)
 
 
 class UsageError(PosekitError):
@@ -122,7 +116,7 @@ def detector_config(args: argparse.Namespace) -> DetectorConfig:
             raise UsageError(f"No input images found in {', '.join(args.paths)}.")
         height, width = load_image(first).shape[:2]
         camera = Camera.from_fov(width, height, args.fov)
-        warn(
+        warn_stderr(
             f"warning: approximate camera from --fov {args.fov:g} for {width}x{height} images "
             "(square pixels, centred, no distortion): poses are approximate"
         )

@@ -7,7 +7,7 @@ import sys
 from typing import Any
 
 from posekit.batch import detect_files
-from posekit_cli.common import UsageError, add_detector_arguments, detector_config, warn
+from posekit_cli.common import UsageError, add_detector_arguments, detector_config
 
 EXAMPLE = """example:
   posekit detect photos/ --camera camera.yaml --tag-size 0.16 --out poses.jsonl
@@ -43,7 +43,6 @@ def run(args: argparse.Namespace) -> int:
         recursive=args.recursive,
         force=args.force,
         quiet=args.quiet,
-        warn=warn,
     )
     if not args.quiet:
         print(f"posekit detect: {summary.line()}", file=sys.stderr)

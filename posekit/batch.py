@@ -45,6 +45,7 @@ __all__ = [
     "detect_files",
     "expand_inputs",
     "run_batch",
+    "warn_stderr",
 ]
 
 IMAGE_SUFFIXES = frozenset(
@@ -340,7 +341,7 @@ def _drive(
     config: DetectorConfig,
     writer: RecordWriter,
     *,
-    workers: int,
+    workers: int | None,
     every: int,
     annotate_dir: Path | None,
     quiet: bool,
@@ -351,7 +352,11 @@ def _drive(
     start = time.perf_counter()
     try:
         for result in run_batch(
-            items, config, workers=workers, every=every, annotate_dir=annotate_dir
+            items,
+            config,
+            workers=workers or os.cpu_count() or 1,
+            every=every,
+            annotate_dir=annotate_dir,
         ):
             summary.images += 1
             if result.error is not None:
@@ -369,8 +374,17 @@ def _drive(
     return summary
 
 
-def _warn_stderr(message: str) -> None:
+def warn_stderr(message: str) -> None:
+    """The default warning sink: one line on stderr (shown with --quiet too, which silences
+    only the progress bar and the summary)."""
     print(message, file=sys.stderr)
+
+
+def _expand(inputs: Sequence[str | Path], recursive: bool) -> list[tuple[str, str]]:
+    items = expand_inputs(inputs, recursive=recursive)
+    if not items:
+        raise PosekitError(f"No input images found in {', '.join(map(str, inputs))}.")
+    return items
 
 
 def detect_files(
@@ -384,19 +398,17 @@ def detect_files(
     recursive: bool = False,
     force: bool = False,
     quiet: bool = False,
-    warn: Callable[[str], None] = _warn_stderr,
+    warn: Callable[[str], None] = warn_stderr,
 ) -> BatchSummary:
     """``posekit detect``: write one record per detection to ``out`` (a file, or ``-``)."""
-    items = expand_inputs(inputs, recursive=recursive)
-    if not items:
-        raise PosekitError(f"No input images found in {', '.join(map(str, inputs))}.")
+    items = _expand(inputs, recursive)
     stream, close = _open_output(out, force)
     try:
         return _drive(
             items,
             config,
             RecordWriter(stream, fmt),
-            workers=workers or os.cpu_count() or 1,
+            workers=workers,
             every=every,
             annotate_dir=None,
             quiet=quiet,
@@ -417,12 +429,10 @@ def annotate_files(
     recursive: bool = False,
     force: bool = False,
     quiet: bool = False,
-    warn: Callable[[str], None] = _warn_stderr,
+    warn: Callable[[str], None] = warn_stderr,
 ) -> BatchSummary:
     """``posekit annotate``: annotated images under ``out_dir`` and ``out_dir/poses.jsonl``."""
-    items = expand_inputs(inputs, recursive=recursive)
-    if not items:
-        raise PosekitError(f"No input images found in {', '.join(map(str, inputs))}.")
+    items = _expand(inputs, recursive)
     directory = Path(out_dir)
     records = directory / "poses.jsonl"
     if records.exists() and not force:
@@ -433,7 +443,7 @@ def annotate_files(
             items,
             config,
             RecordWriter(stream, "jsonl"),
-            workers=workers or os.cpu_count() or 1,
+            workers=workers,
             every=every,
             annotate_dir=directory,
             quiet=quiet,

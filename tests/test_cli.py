@@ -18,7 +18,7 @@ import posekit
 from data_synth.dataset import read_truth, write_dataset
 from data_synth.render import render_scene
 from posekit.draw import axis_endpoints
-from posekit.records import CSV_COLUMNS, SCHEMA
+from posekit.records import CSV_COLUMNS, SCHEMA, read_jsonl
 from tests.conftest import scene, tag_spec
 
 COMMANDS = ("detect", "annotate", "synth", "eval", "demo")
@@ -35,7 +35,7 @@ def run(*args: str | Path, cwd: Path | None = None) -> subprocess.CompletedProce
 
 
 def records(text: str) -> list[dict]:
-    return [json.loads(line) for line in text.splitlines() if line.strip()]
+    return list(read_jsonl(io.StringIO(text)))
 
 
 @pytest.fixture(scope="module")
