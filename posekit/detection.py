@@ -54,8 +54,11 @@ class Detection:
     pose: TagPose | None = None
 
     def __post_init__(self) -> None:
-        self.corners.setflags(write=False)
-        self.center.setflags(write=False)
+        # Own, contiguous float64 copies: OpenCV refuses strided views of a larger array.
+        for name in ("corners", "center"):
+            value = np.array(getattr(self, name), dtype=np.float64, order="C")
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
 
     def with_corners(self, corners: FloatArray, *, refined: bool) -> Detection:
         """A copy with new corners (and the centre recomputed from them)."""

@@ -27,13 +27,20 @@ from posekit.validation import FloatArray
 
 __all__ = ["EdgeFit", "refine_corners", "refine_quads"]
 
-_INV_SQRT_2PI = 1.0 / np.sqrt(2.0 * np.pi)
+_F = np.float32
+Float32Array = npt.NDArray[np.float32]
 _ITERATIONS = 6
+#: The fit starts from levels measured this far (pixels) from the detector's line, and from
+#: this edge width.
+_LEVEL_CLEARANCE_PX = 1.0
+_BLUR_START_PX = 0.8
+#: Pixels per block of the fit's padded layout (one edge per block).
+_BLOCK = 64
 _TOLERANCE_PX = 2e-4  # stop when no line moves further over its band
 #: Smallest cell (pixels) whose sides are fitted: below it the band cannot avoid the data bits.
 MIN_CELL_PX = 3.5
 #: Largest corner move accepted from a fit (pixels): the detectors are better than this.
-MAX_SHIFT_PX = 1.5
+MAX_SHIFT_PX = 2.0
 #: Fitted edge width s must lie in this range (pixels) for a side to count as fitted.
 _BLUR_RANGE = (0.1, 3.0)
 _MIN_PIXELS = 12
@@ -115,20 +122,32 @@ def _band(
     return coords, values, edge, 2.0 * tau[valid] - 1.0
 
 
-def _gauss_cdf(z: FloatArray) -> FloatArray:
+def _gauss_cdf(z: Float32Array) -> Float32Array:
     """The standard normal CDF to within 1.8e-4 (the tanh form), 3x faster than ``ndtr``.
 
     At a contrast of 200 grey levels the difference is under 0.04 of a level, far below image
     noise; the model is symmetric, so the fitted edge position is not biased by it.
     """
     t = z * z
-    t *= 0.0356774081
-    t += 0.7978845608
+    t *= _F(0.0356774081)
+    t += _F(0.7978845608)
     t *= z
     np.tanh(t, out=t)
-    t *= 0.5
-    t += 0.5
+    t *= _F(0.5)
+    t += _F(0.5)
     return t
+
+
+def _gauss_pdf(z: Float32Array, cdf: Float32Array) -> Float32Array:
+    """The derivative of :func:`_gauss_cdf` at ``z``, given its value there: the exact
+    Jacobian of the fitted model (no separate ``exp``)."""
+    out: Float32Array = _F(1.0) - cdf
+    out *= cdf
+    t = z * z
+    t *= _F(2.0 * 3.0 * 0.0356774081)
+    t += _F(2.0 * 0.7978845608)
+    out *= t
+    return out
 
 
 def _fit_edges(
@@ -138,105 +157,166 @@ def _fit_edges(
     tau: FloatArray,
     normal: FloatArray,
     rho: FloatArray,
+    scale: FloatArray,
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, npt.NDArray[np.bool_]]:
     """Batched damped Gauss-Newton fit of ``A(tau) + B(tau) Phi((n.x - rho) / s)`` for E edges.
 
-    Pixels come flat (P of them, ``edge`` telling whose they are, sorted) and are laid out
-    padded, one row per edge, so that every per-edge sum is a contiguous row sum and the normal
-    equations are one batched matrix product. The levels vary linearly along the edge
-    (``A = A0 + A1 tau``, ``B = B0 + B1 tau``): a lighting gradient would otherwise tilt the
-    fitted line. ``normal`` points out of the tag. Returns normals (E, 2), rho (E,), s (E,),
-    B0 (E,) and which fits are usable.
+    Pixels come flat (P of them, ``edge`` telling whose they are, sorted). They are laid out
+    in blocks of ``_BLOCK`` pixels, each block of one edge, so that padding wastes little and
+    the normal equations are one batched matrix product per iteration, summed over each
+    edge's blocks. The per-pixel work is in float32 (coordinates are taken about each band's
+    mean point, so float32 resolves 1e-5 px); parameters, sums and the solve are float64.
+    The levels vary linearly along the edge (``A = A0 + A1 tau``, ``B = B0 + B1 tau``): a
+    lighting gradient would otherwise tilt the fitted line. ``normal`` points out of the tag;
+    ``scale`` (E,) is ideal pixels per image pixel across each edge, for the limits that are
+    set in image pixels. Returns normals (E, 2), rho (E,), s (E,) in ideal pixels, B0 (E,)
+    and which fits are usable.
     """
     n_edges = len(rho)
     counts = np.bincount(edge, minlength=n_edges)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    width = max(1, int(counts.max(initial=0)))
-    slot = np.arange(len(edge)) - starts[edge]
+    blocks = -(-counts // _BLOCK)
+    first_block = np.concatenate([[0], np.cumsum(blocks)[:-1]])
+    first_pixel = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    within = np.arange(len(edge)) - first_pixel[edge]
+    row, slot = first_block[edge] + within // _BLOCK, within % _BLOCK
+    n_blocks = max(1, int(blocks.sum()))
+    owner = np.repeat(np.arange(n_edges), blocks)  # the edge of each block
+    to_edges = np.zeros((n_edges, n_blocks))  # block sums -> edge sums, as a matrix product
+    to_edges[owner, np.arange(len(owner))] = 1.0
 
-    def pad(x: FloatArray) -> FloatArray:
-        out = np.zeros((n_edges, width))
-        out[edge, slot] = x
+    def pad(x: FloatArray) -> Float32Array:
+        out = np.zeros((n_blocks, _BLOCK), np.float32)
+        out[row, slot] = x
         return out
 
-    mask = pad(np.ones(len(edge)))
-    values_p, tau_p = pad(values), pad(tau)
     # Work about each band's mean point: better conditioned; rho is moved back at the end.
     safe_counts = np.maximum(counts, 1)
-    origin = np.stack([pad(coords[:, 0]).sum(1), pad(coords[:, 1]).sum(1)], -1)
-    origin /= safe_counts[:, None]
-    cx = pad(coords[:, 0] - origin[edge, 0])
-    cy = pad(coords[:, 1] - origin[edge, 1])
+    origin = np.stack(
+        [np.bincount(edge, coords[:, 0], n_edges), np.bincount(edge, coords[:, 1], n_edges)], -1
+    ) / safe_counts[:, None].astype(np.float64)
+    rel_x, rel_y = coords[:, 0] - origin[edge, 0], coords[:, 1] - origin[edge, 1]
     rho = rho - (normal * origin).sum(-1)
-    dist = cx * normal[:, :1] + cy * normal[:, 1:] - rho[:, None]
-    outside = (dist > 0) * mask
-    inside = mask - outside
-    n_out = outside.sum(1)
+    signed = rel_x * normal[edge, 0] + rel_y * normal[edge, 1] - rho[edge]
+    n_out = np.bincount(edge, signed > 0, n_edges)
     n_in = counts - n_out
     enough = (n_in >= 3) & (n_out >= 3) & (counts >= _MIN_PIXELS)
-    A = (values_p * inside).sum(1) / np.maximum(n_in, 1)
-    B = (values_p * outside).sum(1) / np.maximum(n_out, 1) - A
+    # Start the levels from the pixels clear of the blurred step, where there are some.
+    clearance = (_LEVEL_CLEARANCE_PX * scale)[edge]
+    far_in, far_out = signed < -clearance, signed > clearance
+    k_in, k_out = np.bincount(edge, far_in, n_edges), np.bincount(edge, far_out, n_edges)
+    far_in |= (signed <= 0) & (k_in < 3)[edge]
+    far_out |= (signed > 0) & (k_out < 3)[edge]
+    A = np.bincount(edge, values * far_in, n_edges) / np.maximum(
+        np.bincount(edge, far_in, n_edges), 1
+    )
+    B = np.bincount(edge, values * far_out, n_edges) / np.maximum(
+        np.bincount(edge, far_out, n_edges), 1
+    )
+    B -= A
+    mask, values_p, tau_p = pad(np.ones(len(edge))), pad(values), pad(tau)
+    cx, cy = pad(rel_x), pad(rel_y)
+    extent = np.zeros(n_edges)  # the band's reach from its mean point, for the stop test
+    np.maximum.at(extent, owner, (cx * cx + cy * cy).max(1))
+    extent = np.sqrt(extent)
     zero = np.zeros(n_edges)
     # alpha, rho, A0, A1, B0, B1, s
     params = np.stack(
-        [np.arctan2(normal[:, 1], normal[:, 0]), rho, A, zero, B, zero, np.ones(n_edges)], -1
+        [np.arctan2(normal[:, 1], normal[:, 0]), rho, A, zero, B, zero, _BLUR_START_PX * scale],
+        -1,
     )
     lam = np.full(n_edges, 1e-3)
-    extent = np.sqrt((cx * cx + cy * cy).max(1))
 
-    def evaluate(pr: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        inv_s = (1.0 / np.maximum(pr[:, 6], 1e-3))[:, None]
-        z = (cx * np.cos(pr[:, :1]) + cy * np.sin(pr[:, :1]) - pr[:, 1:2]) * inv_s
+    def evaluate(
+        pr: FloatArray,
+    ) -> tuple[Float32Array, Float32Array, Float32Array, FloatArray]:
+        pb = pr[owner].astype(np.float32)
+        z = cx * np.cos(pb[:, :1]) + cy * np.sin(pb[:, :1]) - pb[:, 1:2]
+        z /= np.maximum(pb[:, 6:7], _F(1e-3))
         cdf = _gauss_cdf(z)
         residual = (
-            values_p - pr[:, 2:3] - pr[:, 3:4] * tau_p - (pr[:, 4:5] + pr[:, 5:6] * tau_p) * cdf
+            values_p - pb[:, 2:3] - pb[:, 3:4] * tau_p - (pb[:, 4:5] + pb[:, 5:6] * tau_p) * cdf
         )
         residual *= mask
-        return residual, z, cdf, np.einsum("ij,ij->i", residual, residual)
+        cost = to_edges @ np.einsum("ij,ij->i", residual, residual, dtype=np.float64)
+        return residual, z, cdf, cost
 
     residual, z, cdf, cost = evaluate(params)
     eye = np.eye(7)
     diagonal = np.arange(7)
-    J = np.empty((n_edges, 7, width))
+    J = np.empty((n_blocks, 7, _BLOCK), np.float32)
     J[:, 2] = mask  # d model / d A0
     J[:, 3] = tau_p  # d model / d A1 (tau is 0 in the padding)
     for _ in range(_ITERATIONS):
-        c, sn = np.cos(params[:, :1]), np.sin(params[:, :1])
-        g = (params[:, 4:5] + params[:, 5:6] * tau_p) * np.exp(-0.5 * z * z)
-        g *= mask * (_INV_SQRT_2PI / params[:, 6:7])
-        np.multiply(g, cy * c - cx * sn, out=J[:, 0])  # d model / d alpha
+        pb = params[owner].astype(np.float32)
+        g = _gauss_pdf(z, cdf)
+        g *= pb[:, 4:5] + pb[:, 5:6] * tau_p
+        g *= mask / pb[:, 6:7]
+        np.multiply(g, cy * np.cos(pb[:, :1]) - cx * np.sin(pb[:, :1]), out=J[:, 0])  # d alpha
         np.negative(g, out=J[:, 1])  # d model / d rho
         np.multiply(cdf, mask, out=J[:, 4])  # d model / d B0
         np.multiply(tau_p, J[:, 4], out=J[:, 5])  # d model / d B1
         np.multiply(J[:, 1], z, out=J[:, 6])  # d model / d s
-        JtJ = np.matmul(J, np.ascontiguousarray(J.transpose(0, 2, 1)))  # BLAS: 3x faster
-        Jtr = np.matmul(J, residual[:, :, None])
+        JtJ_blocks = np.matmul(J, np.ascontiguousarray(J.transpose(0, 2, 1)))
+        Jtr_blocks = np.matmul(J, residual[:, :, None])
+        JtJ = (to_edges @ JtJ_blocks.reshape(n_blocks, 49).astype(np.float64)).reshape(-1, 7, 7)
+        Jtr = to_edges @ Jtr_blocks.reshape(n_blocks, 7).astype(np.float64)
         diag = JtJ[:, diagonal, diagonal]
         damped = JtJ + (lam[:, None] * diag + 1e-9)[:, :, None] * eye
         try:
-            step = np.linalg.solve(damped, Jtr)[:, :, 0]
+            step = np.linalg.solve(damped, Jtr[:, :, None])[:, :, 0]
         except np.linalg.LinAlgError:
             break
         trial = params + step
         r_t, z_t, cdf_t, cost_t = evaluate(trial)
         better = (cost_t < cost) & (trial[:, 6] > 0.05) & np.isfinite(cost_t)
         params = np.where(better[:, None], trial, params)
-        take = better[:, None]
+        take = better[owner][:, None]
         residual = np.where(take, r_t, residual)
         z = np.where(take, z_t, z)
         cdf = np.where(take, cdf_t, cdf)
         cost = np.where(better, cost_t, cost)
         lam = np.where(better, np.maximum(lam / 10.0, 1e-9), lam * 10.0)
-        # Converged: no line moves by more than 1e-5 px over its band (a rejected step of a
-        # converged edge is as small, so it counts too).
+        # Converged: no line moves by more than the tolerance over its band (a rejected step
+        # of a converged edge is as small, so it counts too).
         if ((np.abs(step[:, 1]) + np.abs(step[:, 0]) * extent) < _TOLERANCE_PX).all():
             break
     n = np.stack([np.cos(params[:, 0]), np.sin(params[:, 0])], -1)
     ok = enough & np.isfinite(params).all(1)
     rms = np.sqrt(cost / safe_counts)
-    ok &= (params[:, 6] > _BLUR_RANGE[0]) & (params[:, 6] < _BLUR_RANGE[1])
+    blur = params[:, 6] / scale
+    ok &= (blur > _BLUR_RANGE[0]) & (blur < _BLUR_RANGE[1])
     ok &= (np.abs(params[:, 4]) > 20.0) & (rms < 0.2 * np.abs(params[:, 4]))
     return n, params[:, 1] + (n * origin).sum(-1), params[:, 6], params[:, 4], ok
+
+
+def _scale_across(quads: FloatArray, camera: Camera | None) -> FloatArray:
+    """Ideal (undistorted) pixels per image pixel across each side of each quad, (T, 4),
+    measured over one image pixel at the side's midpoint."""
+    if camera is None:
+        return np.ones(quads.shape[:2])
+    after = np.roll(quads, -1, axis=1)
+    along = after - quads
+    across = np.stack([along[..., 1], -along[..., 0]], -1)
+    across /= np.maximum(np.linalg.norm(across, axis=-1, keepdims=True), 1e-12)
+    middle = 0.5 * (quads + after)
+    ends = camera.undistort_points(np.stack([middle - 0.5 * across, middle + 0.5 * across]))
+    return np.asarray(np.maximum(np.linalg.norm(ends[1] - ends[0], axis=-1), 1e-6))
+
+
+def _intersect(normals: FloatArray, rho: FloatArray) -> FloatArray:
+    """Corner i of each quad where side i-1 meets side i; lines ``n . x = rho``, (T, 4, ...).
+
+    Near-parallel sides give NaN."""
+    prev_n, prev_rho = np.roll(normals, 1, axis=1), np.roll(rho, 1, axis=1)
+    det = prev_n[..., 0] * normals[..., 1] - prev_n[..., 1] * normals[..., 0]
+    safe = np.where(np.abs(det) < 1e-9, np.nan, det)
+    return np.stack(
+        [
+            (prev_rho * normals[..., 1] - rho * prev_n[..., 1]) / safe,
+            (prev_n[..., 0] * rho - normals[..., 0] * prev_rho) / safe,
+        ],
+        -1,
+    )
 
 
 def refine_quads(
@@ -271,13 +351,16 @@ def refine_quads(
         return []
     use_camera = camera if camera is not None and camera.has_distortion else None
     ideal = use_camera.undistort_points(quads) if use_camera is not None else quads
-    sides = np.linalg.norm(np.roll(ideal, -1, axis=1) - ideal, axis=2)  # (T, 4)
+    sides = np.linalg.norm(np.roll(quads, -1, axis=1) - quads, axis=2)  # (T, 4), image px
     cell_px = sides.min(axis=1) / np.asarray(cells, dtype=np.float64).reshape(-1)
-    width = np.clip(0.8 * cell_px, 1.2, 3.0)
+    # Band and blur are chosen in image pixels; the fit runs in ideal ones. ``scale``: ideal
+    # pixels per image pixel across each side (1 without distortion; 3 and more at the rim
+    # of a fisheye image).
+    scale = _scale_across(quads, use_camera).reshape(-1)
+    edge_width = np.repeat(np.clip(0.8 * cell_px, 1.2, 3.0), 4) * scale
     p = ideal.reshape(-1, 2)
     q = np.roll(ideal, -1, axis=1).reshape(-1, 2)
-    edge_width = np.repeat(width, 4)
-    coords, values, edge, tau = _band(gray, p, q, edge_width, 0.5 * edge_width + 1.0, use_camera)
+    coords, values, edge, tau = _band(gray, p, q, edge_width, 0.5 * edge_width + scale, use_camera)
     along = q - p
     normal = np.stack([along[:, 1], -along[:, 0]], -1) / np.linalg.norm(along, axis=1)[:, None]
     rho = (normal * p).sum(-1)
@@ -285,25 +368,17 @@ def refine_quads(
     inward = (normal * centre).sum(-1) - rho > 0
     normal = np.where(inward[:, None], -normal, normal)
     rho = np.where(inward, -rho, rho)
-    n_fit, rho_fit, blur, contrast, ok = _fit_edges(coords, values, edge, tau, normal, rho)
+    n_fit, rho_fit, blur, contrast, ok = _fit_edges(coords, values, edge, tau, normal, rho, scale)
+    blur = blur / scale  # image pixels
 
     n_fit = n_fit.reshape(-1, 4, 2)
     rho_fit = rho_fit.reshape(-1, 4)
-    prev_n, prev_rho = np.roll(n_fit, 1, axis=1), np.roll(rho_fit, 1, axis=1)
-    system = np.stack([prev_n, n_fit], axis=2)  # corner i: side i-1 meets side i
-    det = np.linalg.det(system)
-    safe = np.where(np.abs(det) < 1e-9, 1.0, det)
-    rhs = np.stack([prev_rho, rho_fit], -1)
-    refined = np.stack(
-        [
-            (rhs[..., 0] * system[..., 1, 1] - rhs[..., 1] * system[..., 0, 1]) / safe,
-            (system[..., 0, 0] * rhs[..., 1] - system[..., 1, 0] * rhs[..., 0]) / safe,
-        ],
-        -1,
+    refined = _intersect(n_fit, rho_fit)
+    ok_tag: npt.NDArray[np.bool_] = np.asarray(
+        ok.reshape(-1, 4).all(axis=1) & np.isfinite(refined).all(axis=(1, 2))
     )
     if use_camera is not None:
-        refined = use_camera.project_ideal(refined)
-    ok_tag = ok.reshape(-1, 4).all(axis=1) & (np.abs(det) >= 1e-9).all(axis=1)
+        refined = use_camera.project_ideal(np.nan_to_num(refined))
     results = []
     for i in range(len(quads)):
         shift = float(np.linalg.norm(refined[i] - quads[i], axis=1).max())

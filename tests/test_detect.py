@@ -261,3 +261,41 @@ def test_pnp_agreement_on_many_rendered_tags_both_backends() -> None:
             for det in posekit.detect(image, backend=backend, camera=camera, tag_size=0.16):
                 assert det.pose is not None
                 assert det.pose.pnp_agreement_deg < 1e-9
+
+
+def test_detection_keeps_its_own_contiguous_corners(one_tag: tuple) -> None:
+    """A Detection made from a strided view (a column pick of a (T, 4, 2) array) must still
+    work with OpenCV, which refuses such views; the pose matches the contiguous one."""
+    camera, image, _, _ = one_tag
+    (det,) = posekit.detect(image, camera=camera)
+    stacked = np.stack([det.corners, det.corners])[:, [0, 1, 2, 3]]
+    view = stacked[0]
+    assert not view.flags["C_CONTIGUOUS"]
+    strided = posekit.Detection(
+        det.family, det.id, view, det.center, det.hamming, det.decision_margin, det.backend
+    )
+    assert strided.corners.flags["C_CONTIGUOUS"] and not strided.corners.flags["WRITEABLE"]
+    ours = posekit.estimate_pose(strided, camera, 0.16)
+    reference = posekit.estimate_pose(det, camera, 0.16)
+    np.testing.assert_array_equal(ours.tag2cam.R, reference.tag2cam.R)
+
+
+def test_edge_fit_at_the_rim_of_a_fisheye_image() -> None:
+    """Band and blur limits are set in image pixels: at the rim of a fisheye image one image
+    pixel spans several ideal ones, and a band chosen in ideal pixels saw only the blurred
+    step. This tag's library corners are off by more than 1 px; the fit brings them within
+    0.2 px (it was refused before the change, and kept the library's)."""
+    from data_synth.dataset import dataset_specs
+    from data_synth.render import render_scene
+
+    spec = dataset_specs("fisheye", 10, 11)[9]
+    image, truth = render_scene(spec)
+    (expected,) = [t for t in truth if t.id == 231]
+    camera = spec.camera_model()
+    raw = Detector(camera=camera, refine=False).detect(image)
+    fitted = Detector(camera=camera).detect(image)
+    (before,) = [d for d in raw if d.id == 231]
+    (after,) = [d for d in fitted if d.id == 231]
+    assert np.linalg.norm(before.corners - expected.corners, axis=1).max() > 1.0
+    assert after.refined
+    assert np.linalg.norm(after.corners - expected.corners, axis=1).max() < 0.2
