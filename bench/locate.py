@@ -9,7 +9,8 @@ Run: ``.venv/bin/python bench/locate.py [--scenes 40] [--noise-renders 200]``
 2. Covariance honesty: one scene rendered with fresh noise many times; the share of renders
    whose rotation and position errors fall within the reported 2 sigma, per axis.
 3. Three tags 0.5 m apart on a body at 3 m: median error of the orientation from their
-   positions against each tag's own rotation.
+   positions (as measured, and fitted to the body's declared shape) against each tag's own
+   rotation.
 """
 
 from __future__ import annotations
@@ -121,8 +122,11 @@ def covariance(renders: int) -> None:
 
 def body(scenes: int) -> None:
     rng = np.random.default_rng(3)
-    from_positions, per_tag = [], []
+    plain, shaped, per_tag = [], [], []
     on_body = {0: [0.0, 0.0, 0.0], 1: [0.5, 0.0, 0.0], 2: [0.0, 0.5, 0.0]}
+    arm = Layout.from_dict(
+        {"bodies": [{"name": "arm", "origin": 0, "nose": 1, "side": 2, "points": on_body}]}
+    ).bodies["arm"]
     for s in range(scenes):
         R = (
             np.diag([1.0, -1.0, -1.0])
@@ -135,17 +139,20 @@ def body(scenes: int) -> None:
             specs.append(TagSpec("tag36h11", i, SIZE, as_mat3(tag2cam.R), as_vec3(tag2cam.t)))
         spec = SceneSpec(1280, 720, CAMERA, tuple(specs), seed=s, blur_sigma=0.8, noise_sigma=3.0)
         image, _ = render_scene(spec)
-        dets = posekit.detect(image, camera=spec.camera_model(), tag_size=SIZE)
+        camera = spec.camera_model()
+        dets = posekit.detect(image, camera=camera, tag_size=SIZE)
         if len(dets) < 3:
             continue
-        from_positions.append(deg(body_orientation(dets, origin=0, nose=1, side=2).as_matrix(), R))
+        plain.append(deg(body_orientation(dets, origin=0, nose=1, side=2).as_matrix(), R))
+        shaped.append(deg(body_orientation(dets, body=arm, camera=camera).as_matrix(), R))
         per_tag.append([deg(d.pose.tag2cam.R, R) for d in dets])
     tags = np.median(np.array(per_tag), axis=0)
-    print(f"4. three tags 0.5 m apart at 3 m, {len(from_positions)} scenes: median error")
+    print(f"4. three tags 0.5 m apart at 3 m, {len(plain)} scenes: median error")
     print(
-        f"   from positions {np.median(from_positions):.4f} deg; each tag's own rotation "
-        f"{', '.join(f'{v:.4f}' for v in tags)} deg"
+        f"   from positions fitted to the body's declared shape {np.median(shaped):.4f} deg; "
+        f"from the positions as measured {np.median(plain):.4f} deg"
     )
+    print(f"   each tag's own rotation {', '.join(f'{v:.4f}' for v in tags)} deg")
 
 
 def main() -> None:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -21,7 +21,7 @@ import yaml
 from posekit.errors import CameraFileError, InvalidInputError
 from posekit.validation import FloatArray, as_float_array, check_trailing_shape
 
-__all__ = ["Camera", "DistortionModel"]
+__all__ = ["Camera", "DistortionModel", "point_jacobian"]
 
 DistortionModel = Literal["pinhole", "fisheye"]
 
@@ -480,3 +480,18 @@ def _camera_from_mapping(data: Mapping[str, Any], file: Path) -> Camera:
         return Camera(K, dist, size[0], size[1], model)
     except InvalidInputError as exc:
         raise CameraFileError(f"{file}: {exc}") from exc
+
+
+def point_jacobian(f: Callable[[FloatArray], FloatArray], points: npt.ArrayLike) -> FloatArray:
+    """The 2x2 Jacobian ``d f / d point`` of a pixel map ``(..., 2) -> (..., 2)`` (such as
+    :meth:`Camera.undistort_points`) at each point, ``(..., 2, 2)``, by central differences
+    over 1e-3 px: lens maps are smooth on that scale."""
+    pts = check_trailing_shape(as_float_array(points, "points"), "points", (2,))
+    step = 1e-3
+    columns = []
+    for axis in range(2):
+        offset = np.zeros(2)
+        offset[axis] = step
+        columns.append((f(pts + offset) - f(pts - offset)) / (2 * step))
+    result: FloatArray = np.stack(columns, -1)
+    return result

@@ -122,7 +122,9 @@ class Detector:
                 self.camera,
             )
             detections = [
-                d.with_corners(fit.corners, refined=True) if fit.ok else d
+                d.with_corners(fit.corners, refined=True, covariance=fit.covariance)
+                if fit.ok
+                else d
                 for d, fit in zip(detections, fits, strict=True)
             ]
         out: list[Detection] = []

@@ -41,6 +41,9 @@ class Detection:
         Whether posekit's sub-pixel edge refinement moved the corners.
     pose : TagPose or None
         Set when a camera and tag size were given.
+    corner_covariance : ndarray, shape (8, 8), or None
+        Covariance of the corners ``(x0, y0, ..., x3, y3)`` in pixels^2, propagated from the
+        edge fits' residuals (set when ``refined``). ``posekit.locate_camera`` uses it.
     """
 
     family: str
@@ -52,18 +55,29 @@ class Detection:
     backend: str
     refined: bool = False
     pose: TagPose | None = None
+    corner_covariance: FloatArray | None = None
 
     def __post_init__(self) -> None:
         # Own, contiguous float64 copies: OpenCV refuses strided views of a larger array.
-        for name in ("corners", "center"):
+        for name in ("corners", "center", "corner_covariance"):
+            if getattr(self, name) is None:
+                continue
             value = np.array(getattr(self, name), dtype=np.float64, order="C")
             value.setflags(write=False)
             object.__setattr__(self, name, value)
 
-    def with_corners(self, corners: FloatArray, *, refined: bool) -> Detection:
+    def with_corners(
+        self, corners: FloatArray, *, refined: bool, covariance: FloatArray | None = None
+    ) -> Detection:
         """A copy with new corners (and the centre recomputed from them)."""
         corners = np.array(corners, dtype=np.float64).reshape(4, 2)
-        return replace(self, corners=corners, center=quad_center(corners), refined=refined)
+        return replace(
+            self,
+            corners=corners,
+            center=quad_center(corners),
+            refined=refined,
+            corner_covariance=covariance,
+        )
 
     def with_pose(self, pose: TagPose | None) -> Detection:
         return replace(self, pose=pose)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -68,6 +68,9 @@ class Body:
     origin: int
     nose: int
     side: int
+    #: The three tag centres in the body's own frame (metres), by id, when known: then
+    #: ``body_orientation`` fits the measured positions to this shape.
+    points: Mapping[int, FloatArray] | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -116,12 +119,14 @@ class Layout:
             return cls.from_board(**_board_arguments(data["board"], source), source=source)
         if isinstance(data, Mapping) and "field" in data and isinstance(data.get("tags"), list):
             return cls.from_wpilib(data, source=source)
-        if not isinstance(data, Mapping) or not isinstance(data.get("tags"), list):
+        if not isinstance(data, Mapping) or not isinstance(
+            data.get("tags", [] if "bodies" in data else None), list
+        ):
             raise LayoutError(
                 f"{source}: expected a mapping with a list under 'tags' (or a 'board')."
             )
         tags: dict[TagKey, LayoutTag] = {}
-        for index, entry in enumerate(data["tags"]):
+        for index, entry in enumerate(data.get("tags", [])):
             tag = _read_tag(entry, data, f"{source}: tags[{index}]")
             if tag.key in tags:
                 raise LayoutError(
@@ -238,7 +243,7 @@ class Layout:
 
 
 def _read_bodies(entries: Any, source: str) -> dict[str, Body]:
-    """``bodies: [{name, origin, nose, side}, ...]``: three distinct tag ids per body."""
+    """``bodies: [{name, origin, nose, side, points?}, ...]``: three distinct tag ids per body."""
     if not isinstance(entries, list):
         raise LayoutError(f"{source}: expected 'bodies' to be a list.")
     bodies: dict[str, Body] = {}
@@ -254,10 +259,40 @@ def _read_bodies(entries: Any, source: str) -> dict[str, Body]:
             ) from exc
         if len({body.origin, body.nose, body.side}) != 3:
             raise LayoutError(f"{where} ({body.name}): expected three different tag ids.")
+        if "points" in entry:
+            body = replace(body, points=_read_body_points(entry["points"], body, where))
         if body.name in bodies:
             raise LayoutError(f"{where}: duplicate body {body.name!r}.")
         bodies[body.name] = body
     return bodies
+
+
+def _read_body_points(raw: Any, body: Body, where: str) -> dict[int, FloatArray]:
+    """``points: {id: [x, y, z], ...}``: the body's three tag centres in its own frame."""
+    ids = (body.origin, body.nose, body.side)
+    try:
+        points = {int(k): np.asarray(v, dtype=np.float64) for k, v in dict(raw).items()}
+    except (TypeError, ValueError) as exc:
+        raise LayoutError(
+            f"{where} ({body.name}): expected 'points' to map ids to [x, y, z]."
+        ) from exc
+    if sorted(points) != sorted(ids):
+        raise LayoutError(
+            f"{where} ({body.name}): expected 'points' for ids {list(ids)}, got {sorted(points)}."
+        )
+    for i, point in points.items():
+        if point.shape != (3,) or not np.isfinite(point).all():
+            raise LayoutError(f"{where} ({body.name}): expected points[{i}] to be [x, y, z].")
+    if (
+        min(np.linalg.norm(points[a] - points[b]) for a, b in ((ids[0], ids[1]), (ids[0], ids[2])))
+        < 1e-6
+        or np.linalg.norm(
+            np.cross(points[ids[1]] - points[ids[0]], points[ids[2]] - points[ids[0]])
+        )
+        < 1e-12
+    ):
+        raise LayoutError(f"{where} ({body.name}): expected three points not on one line.")
+    return points
 
 
 def _board_arguments(board: Mapping[str, Any], source: str) -> dict[str, Any]:

@@ -3,7 +3,7 @@
 ``locate_camera`` solves for ``cam2world`` from all layout tags' corners jointly:
 hypotheses from each tag's two IPPE poses, the one most tags agree with (a RANSAC over tags,
 exhaustive since there are few), then Levenberg-Marquardt on the agreeing tags' corners, with
-its covariance from the Jacobian and the residual variance.
+its covariance from the Jacobian and the corners' covariance from their edge fits.
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
 from posekit.camera import Camera
@@ -20,7 +21,14 @@ from posekit.detection import Detection
 from posekit.errors import InvalidInputError
 from posekit.layout import Body, Layout, TagKey
 from posekit.orientation import Orientation
-from posekit.pose import TagPose, estimate_pose, refine_lm
+from posekit.pose import (
+    TagPose,
+    corner_covariance_ideal,
+    estimate_pose,
+    pose_covariance,
+    refine_lm,
+    tag_object_points,
+)
 from posekit.transform import Transform
 from posekit.validation import FloatArray
 
@@ -40,7 +48,7 @@ class CameraLocation:
         ``t`` is the camera centre in the world.
     covariance : ndarray, shape (6, 6)
         Of (rotation vector of a small world-frame rotation, radians; camera position, metres),
-        from the Jacobian of the reprojection and the residual variance.
+        from the reprojection Jacobian and the corners' covariance (see ``_covariance``).
     residuals_px : dict
         RMS reprojection error of each used tag's corners, pixels.
     used, dropped : tuple of (family, id)
@@ -178,16 +186,29 @@ def _covariance(
 ) -> FloatArray:
     """Covariance of (world-frame rotation vector, camera position) of ``cam2world``.
 
-    From the reprojection Jacobian in (rvec, tvec) of world2cam, the residual variance over
-    2N - 6 degrees of freedom, and the linearised map to the camera's rotation and position.
+    The solve is unweighted least squares on the undistorted corners, so its covariance is
+    the sandwich ``A (J' S J) A`` with ``A = (J'J)^-1``, J the reprojection Jacobian in
+    (rvec, tvec) of world2cam and S the corners' covariance: each tag's 8x8 from its edge fits
+    (``Detection.corner_covariance``, carried into undistorted pixels), tags independent. A
+    tag's four corners come from four fitted lines, so their errors are correlated; S keeps
+    that. Where a used tag has no corner covariance (its fit failed, or another backend),
+    S is the residual variance over 2N - 6 degrees of freedom times the identity. The result
+    is then carried to the camera's rotation and position by the linearised map.
     """
     world, ideal = _stack(chosen)
     projected, jac = cv2.projectPoints(world, world2cam.rvec, world2cam.t, camera.K, None)
-    residual = projected.reshape(-1) - ideal.reshape(-1)
     J = np.asarray(jac[:, :6], dtype=np.float64)
-    dof = max(1, residual.size - 6)
-    sigma2 = float(residual @ residual) / dof
-    cov_params = sigma2 * np.linalg.pinv(J.T @ J)
+    A = np.linalg.pinv(J.T @ J)
+    tags = [d for _k, _x, _w, d in chosen]
+    if all(d.corner_covariance is not None for d in tags):
+        S = np.zeros((J.shape[0], J.shape[0]))
+        for i, det in enumerate(tags):
+            S[8 * i : 8 * i + 8, 8 * i : 8 * i + 8] = corner_covariance_ideal(det, camera)
+        cov_params = A @ (J.T @ S @ J) @ A
+    else:
+        residual = projected.reshape(-1) - ideal.reshape(-1)
+        sigma2 = float(residual @ residual) / max(1, residual.size - 6)
+        cov_params = sigma2 * A
     # d(cam2world rotation in world, camera centre) / d(rvec, tvec), by central differences.
     base = world2cam.inv()
     step = 1e-7
@@ -206,6 +227,10 @@ def _covariance(
     return result
 
 
+#: How closely a declared body shape holds the fitted tag positions (metres).
+SHAPE_SIGMA_M = 1e-4
+
+
 def body_orientation(
     poses: Mapping[int, TagPose] | Sequence[Detection],
     *,
@@ -213,32 +238,122 @@ def body_orientation(
     nose: int | None = None,
     side: int | None = None,
     body: Body | None = None,
+    points: Mapping[int, npt.ArrayLike] | None = None,
+    camera: Camera | None = None,
 ) -> Orientation:
     """A rigid body's orientation in the camera frame from the positions of three of its tags.
 
     The paper's method needs only two points on a body: the nose direction is from the
     ``origin`` tag's centre to the ``nose`` tag's, and the ``side`` tag's centre fixes the roll.
-    At distance, tag positions are far steadier than one tag's own rotation.
+
+    A tag's position is precise across the line of sight and much less so along it (its range
+    comes from its apparent size). When the body's shape is known, ``points`` (or the body's
+    declared ``points``: the three tag centres in the body's frame), the three positions are
+    first moved to the nearest ones, weighted by each tag's position covariance
+    (:func:`posekit.pose.pose_covariance`, which needs ``camera``), that have exactly that
+    shape: the precise directions then fix the ranges. Without a shape, the tags' own
+    positions are used as measured.
 
     Parameters
     ----------
     poses : mapping of id to TagPose, or detections carrying poses
     origin, nose, side : int
         Tag ids; or ``body``, a :class:`~posekit.layout.Body` declared in a layout.
+    points : mapping of id to (3,), optional
+        The three tag centres in the body's frame, metres.
+    camera : Camera, optional
+        Needed with a shape: the tags' position covariances come from their corners.
     """
     if body is not None:
         origin, nose, side = body.origin, body.nose, body.side
+        if points is None and body.points is not None:
+            points = body.points
     if origin is None or nose is None or side is None:
         raise InvalidInputError("Expected origin, nose and side tag ids, or a body.")
     if isinstance(poses, Mapping):
         table: dict[int, TagPose] = dict(poses)
+        detections: dict[int, Detection] = {}
     else:
-        table = {d.id: d.pose for d in poses if d.pose is not None}
+        detections = {d.id: d for d in poses if d.pose is not None}
+        table = {i: d.pose for i, d in detections.items() if d.pose is not None}
     roles = {"origin": origin, "nose": nose, "side": side}
     missing = [f"{role} (id {i})" for role, i in roles.items() if i not in table]
     if missing:
         raise InvalidInputError(
             f"Expected poses of the origin, nose and side tags, got none for {', '.join(missing)}."
         )
-    centre = table[origin].tag2cam.t
-    return Orientation.from_points(table[nose].tag2cam.t - centre, table[side].tag2cam.t - centre)
+    ids = (origin, nose, side)
+    measured = np.array([table[i].tag2cam.t for i in ids])
+    if points is not None:
+        if camera is None:
+            raise InvalidInputError(
+                "Expected a camera with a body shape: the tags' position covariances need it."
+            )
+        shape = _body_shape(points, ids)
+        covariances = [
+            pose_covariance(detections[i], camera)[3:, 3:]
+            if i in detections
+            else _isotropic_position_covariance(table[i], camera)
+            for i in ids
+        ]
+        measured = _fit_shape(measured, covariances, shape)
+    centre = measured[0]
+    return Orientation.from_points(measured[1] - centre, measured[2] - centre)
+
+
+def _body_shape(points: Mapping[int, npt.ArrayLike], ids: tuple[int, int, int]) -> FloatArray:
+    """Distances origin-nose, origin-side, nose-side of a declared shape."""
+    try:
+        p = [np.asarray(points[i], dtype=np.float64).reshape(3) for i in ids]
+    except (KeyError, ValueError) as exc:
+        raise InvalidInputError(
+            f"Expected points for tag ids {list(ids)} as [x, y, z], got {sorted(points)}."
+        ) from exc
+    return np.array(
+        [np.linalg.norm(p[1] - p[0]), np.linalg.norm(p[2] - p[0]), np.linalg.norm(p[2] - p[1])]
+    )
+
+
+def _isotropic_position_covariance(pose: TagPose, camera: Camera) -> FloatArray:
+    """A tag pose without its detection: corners taken as isotropic (reprojection error)."""
+    corners = camera.project(pose.tag2cam.apply(tag_object_points(pose.tag_size)))
+    det = Detection("", -1, corners, corners.mean(axis=0), 0, float("nan"), "", pose=pose)
+    return pose_covariance(det, camera)[3:, 3:]
+
+
+_PAIRS = ((0, 1), (0, 2), (1, 2))
+
+
+def _fit_shape(
+    measured: FloatArray, covariances: Sequence[FloatArray], distances: FloatArray
+) -> FloatArray:
+    """Positions (3, 3) nearest ``measured`` in each one's covariance whose pairwise
+    distances are ``distances`` (to ``SHAPE_SIGMA_M``): Gauss-Newton, from the measurements."""
+    whiten = []
+    for cov in covariances:
+        w, v = np.linalg.eigh(0.5 * (cov + cov.T))
+        whiten.append(v @ np.diag(1.0 / np.sqrt(np.maximum(w, 1e-16))) @ v.T)
+    x = measured.copy()
+    for _ in range(20):
+        rows, residual = [], []
+        for k in range(3):
+            row = np.zeros((3, 9))
+            row[:, 3 * k : 3 * k + 3] = whiten[k]
+            rows.append(row)
+            residual.append(whiten[k] @ (x[k] - measured[k]))
+        for (a, b), length in zip(_PAIRS, distances, strict=True):
+            delta = x[b] - x[a]
+            norm = float(np.linalg.norm(delta))
+            unit = delta / max(norm, 1e-12)
+            row = np.zeros((1, 9))
+            row[0, 3 * b : 3 * b + 3] = unit / SHAPE_SIGMA_M
+            row[0, 3 * a : 3 * a + 3] = -unit / SHAPE_SIGMA_M
+            rows.append(row)
+            residual.append(np.array([(norm - length) / SHAPE_SIGMA_M]))
+        J, r = np.concatenate(rows), np.concatenate(residual)
+        step = np.linalg.lstsq(J, -r, rcond=None)[0].reshape(3, 3)
+        x = x + step
+        if np.abs(step).max() < 1e-12:
+            break
+    result: FloatArray = x
+    return result

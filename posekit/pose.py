@@ -14,13 +14,14 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from posekit.camera import Camera
+from posekit.camera import Camera, point_jacobian
 from posekit.detection import Detection
+from posekit.errors import InvalidInputError
 from posekit.orientation import Orientation, angle_between
 from posekit.transform import Transform
 from posekit.validation import FloatArray, check_positive
 
-__all__ = ["PoseSolution", "TagPose", "estimate_pose", "tag_object_points"]
+__all__ = ["PoseSolution", "TagPose", "estimate_pose", "pose_covariance", "tag_object_points"]
 
 #: A larger agreement between the a..h orientation and solvePnP's rotation is a bug.
 PNP_AGREEMENT_LIMIT_DEG = 1e-9
@@ -199,3 +200,56 @@ def estimate_pose(detection: Detection, camera: Camera, tag_size: float) -> TagP
         orientation=orientation,
         pnp_agreement_deg=agreement,
     )
+
+
+#: Corner standard deviation assumed for corners without a covariance (pixels), at least.
+UNREFINED_CORNER_SIGMA_PX = 0.05
+
+
+def corner_covariance_ideal(detection: Detection, camera: Camera) -> FloatArray:
+    """The (8, 8) covariance of a detection's corners in undistorted (ideal) pixels.
+
+    From ``Detection.corner_covariance`` (the edge fits), carried through the undistortion's
+    local Jacobian; without one, isotropic with the pose's reprojection error as sigma (at
+    least ``UNREFINED_CORNER_SIGMA_PX``).
+    """
+    if detection.corner_covariance is None:
+        rms = detection.pose.reprojection_error if detection.pose is not None else 0.0
+        sigma = max(float(rms), UNREFINED_CORNER_SIGMA_PX)
+        return np.eye(8) * sigma**2
+    cov = np.asarray(detection.corner_covariance, dtype=np.float64)
+    if not camera.has_distortion:
+        return cov
+    D = point_jacobian(camera.undistort_points, detection.corners)  # (4, 2, 2)
+    block = np.zeros((8, 8))
+    for k in range(4):
+        block[2 * k : 2 * k + 2, 2 * k : 2 * k + 2] = D[k]
+    result: FloatArray = block @ cov @ block.T
+    return result
+
+
+def pose_covariance(detection: Detection, camera: Camera) -> FloatArray:
+    """Covariance (6, 6) of ``(rvec, t)`` of ``detection.pose.tag2cam`` from its corners'.
+
+    The pose is least squares on the undistorted corners, so this is the sandwich
+    ``A (J' S J) A``, ``A = (J'J)^-1``, J the corners' Jacobian in (rvec, t), S the corners'
+    covariance (:func:`corner_covariance_ideal`). Its lower-right 3x3 is the covariance of the
+    tag centre in the camera frame (m^2), long along the line of sight.
+
+    Raises
+    ------
+    InvalidInputError
+        If the detection has no pose.
+    """
+    pose = detection.pose
+    if pose is None:
+        raise InvalidInputError(
+            f"Expected a detection with a pose, got {detection.family} id {detection.id} "
+            "without one (give the detector a camera and a tag size)."
+        )
+    obj = tag_object_points(pose.tag_size)
+    _, jac = cv2.projectPoints(obj, pose.tag2cam.rvec, pose.tag2cam.t, camera.K, None)
+    J = np.asarray(jac[:, :6], dtype=np.float64)
+    A = np.linalg.pinv(J.T @ J)
+    result: FloatArray = A @ (J.T @ corner_covariance_ideal(detection, camera) @ J) @ A
+    return result

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from posekit.camera import Camera
+from posekit.camera import Camera, point_jacobian
 from posekit.validation import FloatArray
 
 __all__ = ["EdgeFit", "refine_corners", "refine_quads"]
@@ -57,6 +57,9 @@ class EdgeFit:
     blur: FloatArray  # (4,) fitted edge widths s in pixels
     contrast: FloatArray  # (4,) fitted step heights B
     shift: float  # largest corner move in pixels
+    #: (8, 8) covariance of (x0, y0, ..., x3, y3) in image pixels^2, from the fits' residuals;
+    #: None when ok is False.
+    covariance: FloatArray | None = None
 
 
 def _band(
@@ -158,7 +161,7 @@ def _fit_edges(
     normal: FloatArray,
     rho: FloatArray,
     scale: FloatArray,
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, npt.NDArray[np.bool_]]:
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, npt.NDArray[np.bool_], FloatArray]:
     """Batched damped Gauss-Newton fit of ``A(tau) + B(tau) Phi((n.x - rho) / s)`` for E edges.
 
     Pixels come flat (P of them, ``edge`` telling whose they are, sorted). They are laid out
@@ -169,8 +172,8 @@ def _fit_edges(
     The levels vary linearly along the edge (``A = A0 + A1 tau``, ``B = B0 + B1 tau``): a
     lighting gradient would otherwise tilt the fitted line. ``normal`` points out of the tag;
     ``scale`` (E,) is ideal pixels per image pixel across each edge, for the limits that are
-    set in image pixels. Returns normals (E, 2), rho (E,), s (E,) in ideal pixels, B0 (E,)
-    and which fits are usable.
+    set in image pixels. Returns normals (E, 2), rho (E,), s (E,) in ideal pixels, B0 (E,),
+    which fits are usable, and the covariance (E, 2, 2) of each line's (angle, rho).
     """
     n_edges = len(rho)
     counts = np.bincount(edge, minlength=n_edges)
@@ -246,6 +249,7 @@ def _fit_edges(
     J = np.empty((n_blocks, 7, _BLOCK), np.float32)
     J[:, 2] = mask  # d model / d A0
     J[:, 3] = tau_p  # d model / d A1 (tau is 0 in the padding)
+    JtJ = np.full((n_edges, 7, 7), np.nan)
     for _ in range(_ITERATIONS):
         pb = params[owner].astype(np.float32)
         g = _gauss_pdf(z, cdf)
@@ -286,7 +290,18 @@ def _fit_edges(
     blur = params[:, 6] / scale
     ok &= (blur > _BLUR_RANGE[0]) & (blur < _BLUR_RANGE[1])
     ok &= (np.abs(params[:, 4]) > 20.0) & (rms < 0.2 * np.abs(params[:, 4]))
-    return n, params[:, 1] + (n * origin).sum(-1), params[:, 6], params[:, 4], ok
+    # Covariance of (alpha, rho) from the normal equations and the pixel residual variance;
+    # rho is moved back from the band's mean point: d rho = d rho' + (dn/dalpha . origin).
+    variance = cost / np.maximum(counts - 7, 1)
+    with np.errstate(all="ignore"):
+        inverse = np.linalg.pinv(JtJ)[:, :2, :2] * variance[:, None, None]
+    lever = (np.stack([-n[:, 1], n[:, 0]], -1) * origin).sum(-1)
+    move = np.zeros((n_edges, 2, 2))
+    move[:, 0, 0] = move[:, 1, 1] = 1.0
+    move[:, 1, 0] = lever
+    line_cov = move @ inverse @ move.transpose(0, 2, 1)
+    ok &= np.isfinite(line_cov).all(axis=(1, 2))
+    return n, params[:, 1] + (n * origin).sum(-1), params[:, 6], params[:, 4], ok, line_cov
 
 
 def _scale_across(quads: FloatArray, camera: Camera | None) -> FloatArray:
@@ -368,7 +383,8 @@ def refine_quads(
     inward = (normal * centre).sum(-1) - rho > 0
     normal = np.where(inward[:, None], -normal, normal)
     rho = np.where(inward, -rho, rho)
-    n_fit, rho_fit, blur, contrast, ok = _fit_edges(coords, values, edge, tau, normal, rho, scale)
+    fit = _fit_edges(coords, values, edge, tau, normal, rho, scale)
+    n_fit, rho_fit, blur, contrast, ok, line_cov = fit
     blur = blur / scale  # image pixels
 
     n_fit = n_fit.reshape(-1, 4, 2)
@@ -377,8 +393,15 @@ def refine_quads(
     ok_tag: npt.NDArray[np.bool_] = np.asarray(
         ok.reshape(-1, 4).all(axis=1) & np.isfinite(refined).all(axis=(1, 2))
     )
+    corner_cov = _corner_covariance(n_fit, np.nan_to_num(refined), line_cov.reshape(-1, 4, 2, 2))
     if use_camera is not None:
-        refined = use_camera.project_ideal(np.nan_to_num(refined))
+        ideal_corners = np.nan_to_num(refined)
+        refined = use_camera.project_ideal(ideal_corners)
+        D = point_jacobian(use_camera.project_ideal, ideal_corners)  # (T, 4, 2, 2)
+        blocks = np.zeros((len(quads), 8, 8))
+        for k in range(4):
+            blocks[:, 2 * k : 2 * k + 2, 2 * k : 2 * k + 2] = D[:, k]
+        corner_cov = blocks @ corner_cov @ blocks.transpose(0, 2, 1)
     results = []
     for i in range(len(quads)):
         shift = float(np.linalg.norm(refined[i] - quads[i], axis=1).max())
@@ -395,9 +418,36 @@ def refine_quads(
                 blur.reshape(-1, 4)[i].copy(),
                 contrast.reshape(-1, 4)[i].copy(),
                 shift if good else 0.0,
+                corner_cov[i].copy() if good else None,
             )
         )
     return results
+
+
+def _corner_covariance(
+    normals: FloatArray, corners: FloatArray, line_cov: FloatArray
+) -> FloatArray:
+    """Covariance (T, 8, 8) of the corners (x0, y0, ..., x3, y3) from each side's (angle, rho)
+    covariance (T, 4, 2, 2), sides independent. Corner i is where side i-1 meets side i:
+    n_k . c = rho_k, so n_k . dc = d rho_k - (dn_k/dalpha . c) d alpha_k."""
+    T = len(normals)
+    G = np.zeros((T, 8, 8))  # d corners / d (alpha_0, rho_0, ..., alpha_3, rho_3)
+    for i in range(4):
+        sides = ((i - 1) % 4, i)
+        N = np.stack([normals[:, k] for k in sides], 1)  # (T, 2, 2), rows n_k
+        with np.errstate(all="ignore"):
+            N_inv = np.linalg.pinv(N)
+        for row, k in enumerate(sides):
+            tangent = np.stack([-normals[:, k, 1], normals[:, k, 0]], -1)
+            G[:, 2 * i : 2 * i + 2, 2 * k] = (
+                -N_inv[:, :, row] * (tangent * corners[:, i]).sum(-1)[:, None]
+            )
+            G[:, 2 * i : 2 * i + 2, 2 * k + 1] = N_inv[:, :, row]
+    L = np.zeros((T, 8, 8))
+    for k in range(4):
+        L[:, 2 * k : 2 * k + 2, 2 * k : 2 * k + 2] = line_cov[:, k]
+    result: FloatArray = G @ L @ G.transpose(0, 2, 1)
+    return result
 
 
 def refine_corners(

@@ -359,3 +359,109 @@ def test_bodies_declared_in_a_layout() -> None:
     ):
         with pytest.raises(LayoutError, match=rf"robot\.yaml: bodies\[\d\].*{message}"):
             Layout.from_dict({"tags": [], "bodies": bodies}, source="robot.yaml")
+
+
+def _body_scene(
+    R_euler: tuple[float, float, float], seed: int
+) -> tuple[Transform, list[posekit.Detection], posekit.Camera]:
+    body2cam = Transform(
+        np.diag([1.0, -1.0, -1.0]) @ Rotation.from_euler("xyz", R_euler, degrees=True).as_matrix(),
+        [0.1, 0.05, 3.0],
+    )
+    specs = []
+    for i, point in ON_BODY.items():
+        tag2cam = body2cam * Transform(np.eye(3), np.array(point) - [0.25, 0.25, 0.0])
+        specs.append(TagSpec("tag36h11", i, 0.16, as_mat3(tag2cam.R), as_vec3(tag2cam.t)))
+    spec = SceneSpec(1280, 720, CAMERA, tuple(specs), seed=seed, blur_sigma=0.8, noise_sigma=3.0)
+    image, _ = render_scene(spec)
+    camera = spec.camera_model()
+    return body2cam, posekit.detect(image, camera=camera, tag_size=0.16), camera
+
+
+ON_BODY = {0: [0.0, 0.0, 0.0], 1: [0.5, 0.0, 0.0], 2: [0.0, 0.5, 0.0]}
+
+
+def test_body_shape_makes_orientation_from_positions_beat_each_tag() -> None:
+    """Ranges are the weak part of tag positions; with the body's declared shape the precise
+    directions fix them. Over 8 oblique views at 3 m, the orientation from the fitted
+    positions has a lower median error than any tag's own rotation, and than the positions
+    as measured (bench/locate.py measures the same on 40 views)."""
+    arm = Layout.from_dict(
+        {"bodies": [{"name": "arm", "origin": 0, "nose": 1, "side": 2, "points": ON_BODY}]}
+    ).bodies["arm"]
+    rng = np.random.default_rng(5)
+    shaped, plain, per_tag = [], [], []
+    for seed in range(8):
+        euler = tuple(rng.uniform(15, 35, 3) * rng.choice([-1, 1], 3))
+        body2cam, dets, camera = _body_scene(euler, seed)
+        assert len(dets) == 3
+        for found, orientation in (
+            (shaped, body_orientation(dets, body=arm, camera=camera)),
+            (plain, body_orientation(dets, origin=0, nose=1, side=2)),
+        ):
+            found.append(np.degrees(angle_between(orientation.as_matrix(), body2cam.R)))
+        per_tag.append([np.degrees(angle_between(d.pose.tag2cam.R, body2cam.R)) for d in dets])
+    best_tag = np.median(per_tag, axis=0).min()
+    assert np.median(shaped) < best_tag
+    assert np.median(shaped) < 0.5 * np.median(plain)
+
+
+def test_body_shape_needs_a_camera_and_its_points() -> None:
+    _, dets, camera = _body_scene((20.0, 25.0, 10.0), 4)
+    with pytest.raises(posekit.InvalidInputError, match="Expected a camera with a body shape"):
+        body_orientation(dets, origin=0, nose=1, side=2, points=ON_BODY)
+    with pytest.raises(posekit.InvalidInputError, match=r"points for tag ids \[0, 1, 2\]"):
+        body_orientation(dets, origin=0, nose=1, side=2, points={0: [0, 0, 0]}, camera=camera)
+    for points, message in (
+        ({0: [0, 0, 0], 1: [1, 0, 0]}, r"expected 'points' for ids \[0, 1, 2\], got \[0, 1\]"),
+        ({0: [0, 0, 0], 1: [1, 0], 2: [0, 1, 0]}, r"expected points\[1\] to be \[x, y, z\]"),
+        ({0: [0, 0, 0], 1: [1, 0, 0], 2: [2, 0, 0]}, "expected three points not on one line"),
+        ([1, 2, 3], "expected 'points' to map ids"),
+    ):
+        entry = {"name": "arm", "origin": 0, "nose": 1, "side": 2, "points": points}
+        with pytest.raises(LayoutError, match=rf"robot\.yaml: bodies\[0\] \(arm\): {message}"):
+            Layout.from_dict({"bodies": [entry]}, source="robot.yaml")
+
+
+def test_camera_covariance_is_honest_over_noisy_renders() -> None:
+    """One 6-tag scene rendered with 60 noise seeds: the errors of the located camera fall
+    within the reported 2 sigma about 95 % of the time (pooled over the six axes), and their
+    spread matches the reported sigma. bench/locate.py runs 200 renders of an 8-tag board."""
+    layout = board()
+    errors, sigmas = [], []
+    for seed in range(60):
+        image, camera = render(layout, seed=100 + seed)
+        located = locate_camera(posekit.detect(image, camera=camera), camera, layout)
+        rot = Rotation.from_matrix(located.cam2world.R @ CAM2WORLD.R.T).as_rotvec()
+        errors.append(np.concatenate([rot, located.cam2world.t - CAM2WORLD.t]))
+        sigmas.append(np.sqrt(np.diag(located.covariance)))
+    errors_a, sigmas_a = np.array(errors), np.array(sigmas)
+    share = float(np.mean(np.abs(errors_a) <= 2 * sigmas_a))
+    assert 0.88 <= share <= 0.995, share
+    spread = errors_a.std(axis=0) / sigmas_a.mean(axis=0)
+    assert ((spread > 0.7) & (spread < 1.3)).all(), spread
+
+
+def test_corner_covariance_matches_the_spread_of_refits() -> None:
+    """The corners' covariance propagated from the edge fits against the scatter of the
+    fitted corners over 80 noise seeds of one tag: per coordinate within 25 %."""
+    body2cam, _, camera = _body_scene((20.0, 25.0, 10.0), 0)
+    tag2cam = body2cam * Transform(np.eye(3), [-0.25, -0.25, 0.0])
+    corners, predicted = [], []
+    for seed in range(80):
+        spec = SceneSpec(
+            1280,
+            720,
+            CAMERA,
+            (TagSpec("tag36h11", 0, 0.16, as_mat3(tag2cam.R), as_vec3(tag2cam.t)),),
+            seed=seed,
+            blur_sigma=0.8,
+            noise_sigma=3.0,
+        )
+        image, _ = render_scene(spec)
+        (det,) = posekit.detect(image, camera=camera)
+        assert det.refined and det.corner_covariance is not None
+        corners.append(det.corners.reshape(-1))
+        predicted.append(np.sqrt(np.diag(det.corner_covariance)))
+    ratio = np.std(corners, axis=0) / np.mean(predicted, axis=0)
+    assert ((ratio > 0.75) & (ratio < 1.25)).all(), ratio
