@@ -6,9 +6,11 @@ Run: ``.venv/bin/python bench/locate.py [--scenes 40] [--noise-renders 200]``
 1. Boards of 4-12 tags on a wall, random camera poses: median rotation and position error of
    the joint pose against the best single tag of the same image (the one nearest the truth,
    an upper bound on what any single-tag choice could do).
-2. Covariance honesty: one scene rendered with fresh noise many times; the share of renders
+2. The same with one tag moved 20 cm in the scene (the layout not told): is it dropped, and
+   does the pose keep case 1's margins?
+3. Covariance honesty: one scene rendered with fresh noise many times; the share of renders
    whose rotation and position errors fall within the reported 2 sigma, per axis.
-3. Three tags 0.5 m apart on a body at 3 m: median error of the orientation from their
+4. Three tags 0.5 m apart on a body at 3 m: median error of the orientation from their
    positions (as measured, and fitted to the body's declared shape) against each tag's own
    rotation.
 """
@@ -50,21 +52,58 @@ def random_camera(rng: np.random.Generator) -> Transform:
     return Transform(R, -R[:, 2] * rng.uniform(2.0, 3.5))
 
 
-def render(layout: Layout, cam2world: Transform, seed: int) -> tuple[np.ndarray, posekit.Camera]:
+def render(
+    layout: Layout, cam2world: Transform, seed: int, moved: dict[int, np.ndarray] | None = None
+) -> tuple[np.ndarray, posekit.Camera]:
+    """The layout seen from ``cam2world``; ``moved`` shifts tags (world metres) in the scene
+    only, so that the layout no longer tells where they are."""
     world2cam = cam2world.inv()
-    specs = [
-        TagSpec(
-            t.family,
-            t.id,
-            t.size,
-            as_mat3((world2cam * t.tag2world).R),
-            as_vec3((world2cam * t.tag2world).t),
-        )
-        for t in layout
-    ]
+    specs = []
+    for t in layout:
+        shift = (moved or {}).get(t.id, np.zeros(3))
+        tag2cam = world2cam * Transform(t.tag2world.R, t.tag2world.t + shift)
+        specs.append(TagSpec(t.family, t.id, t.size, as_mat3(tag2cam.R), as_vec3(tag2cam.t)))
     spec = SceneSpec(1280, 720, CAMERA, tuple(specs), seed=seed, blur_sigma=0.8, noise_sigma=3.0)
     image, _ = render_scene(spec)
     return image, spec.camera_model()
+
+
+def moved_tag(scenes: int) -> None:
+    """Case 2: the same kind of boards, one tag moved 20 cm in the scene (not in the layout)."""
+    rng = np.random.default_rng(4)
+    dropped, only, joint_rot, joint_pos, single_rot, single_pos = [], [], [], [], [], []
+    for s in range(scenes):
+        layout = board_layout(int(rng.integers(4, 13)), rng)
+        cam2world = random_camera(rng)
+        victim = int(rng.integers(0, len(layout)))
+        # Off the wall (towards the camera), so that the moved tag is drawn over the others,
+        # not hidden behind them; it may cover a neighbour.
+        direction = rng.normal(size=3)
+        direction[2] = abs(direction[2])
+        shift = 0.2 * direction / np.linalg.norm(direction)
+        image, camera = render(layout, cam2world, seed=500 + s, moved={victim: shift})
+        dets = posekit.detect(image, camera=camera, tag_size=SIZE)
+        if victim not in [d.id for d in dets]:
+            continue
+        located = locate_camera(dets, camera, layout)
+        dropped.append(("tag36h11", victim) in located.dropped)
+        only.append(located.dropped == (("tag36h11", victim),))
+        joint_rot.append(deg(located.cam2world.R, cam2world.R))
+        joint_pos.append(np.linalg.norm(located.cam2world.t - cam2world.t))
+        singles = [layout[(d.family, d.id)].tag2world * d.pose.cam2tag for d in dets]
+        single_rot.append(min(deg(c.R, cam2world.R) for c in singles))
+        single_pos.append(min(np.linalg.norm(c.t - cam2world.t) for c in singles))
+    jr, jp, sr, sp = (float(np.median(v)) for v in (joint_rot, joint_pos, single_rot, single_pos))
+    print(
+        f"2. one tag of each board moved 20 cm in the scene, {len(dropped)} scenes where it is seen"
+    )
+    print(
+        f"   the moved tag dropped in {np.mean(dropped):.3f} of them, and no other tag with it "
+        f"in {np.mean(only):.3f} (a tag the moved one covers may go too)"
+    )
+    print(f"   joint: rotation {jr:.4f} deg, position {jp * 1000:.2f} mm")
+    print(f"   best single tag: rotation {sr:.4f} deg, position {sp * 1000:.2f} mm")
+    print(f"   ratio single / joint: rotation {sr / jr:.2f}x, position {sp / jp:.2f}x")
 
 
 def boards(scenes: int) -> None:
@@ -161,6 +200,7 @@ def main() -> None:
     parser.add_argument("--noise-renders", type=int, default=200)
     args = parser.parse_args()
     boards(args.scenes)
+    moved_tag(args.scenes)
     covariance(args.noise_renders)
     body(args.scenes)
 

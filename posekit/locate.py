@@ -2,7 +2,8 @@
 
 ``locate_camera`` solves for ``cam2world`` from all layout tags' corners jointly:
 hypotheses from each tag's two IPPE poses, the one most tags agree with (a RANSAC over tags,
-exhaustive since there are few), then Levenberg-Marquardt on the agreeing tags' corners, with
+exhaustive since there are few), then Levenberg-Marquardt on the agreeing tags' corners (and a
+re-check against the refined residuals' own spread), with
 its covariance from the Jacobian and the corners' covariance from their edge fits.
 """
 
@@ -36,6 +37,10 @@ __all__ = ["CameraLocation", "body_orientation", "locate_camera"]
 
 #: A tag agrees with a pose when its corners reproject within this RMS (pixels).
 INLIER_RMS_PX = 2.0
+#: After the joint refinement, a tag must also lie within this many times the median tag
+#: residual, or within REFINED_FLOOR_PX (pixels), whichever is larger.
+REFINED_FACTOR = 6.0
+REFINED_FLOOR_PX = 0.5
 
 
 @dataclass(frozen=True, eq=False)
@@ -129,11 +134,11 @@ def locate_camera(
         hypotheses += [solution.tag2cam * world2tag for solution in pose.solutions]
         source += [index] * len(pose.solutions)
 
-    def agreeing(world2cam: Transform) -> list[int]:
+    def agreeing(world2cam: Transform, limit: float = inlier_rms_px) -> list[int]:
         return [
             i
             for i, (_k, ideal, world, _d) in enumerate(obs)
-            if _rms(world2cam, camera, world, ideal) <= inlier_rms_px
+            if _rms(world2cam, camera, world, ideal) <= limit
         ]
 
     def score(world2cam: Transform) -> tuple[int, float]:
@@ -145,9 +150,13 @@ def locate_camera(
     best = hypotheses[chosen_index]
     # No tag within the threshold (a poor calibration, say): keep the hypothesis's own tag.
     used = agreeing(best) or [source[chosen_index]]
-    for _ in range(2):  # refine on the agreeing tags, then re-check who agrees
+    for _ in range(3):  # refine on the agreeing tags, then re-check who agrees
         best = _refine(best, camera, [obs[i] for i in used])
-        again = agreeing(best)
+        # Refined, the agreeing tags' residuals show how well this camera and these corners
+        # fit: a tag far out of that spread (partly covered, say) disagrees too.
+        typical = float(np.median([_rms(best, camera, obs[i][2], obs[i][1]) for i in used]))
+        limit = min(inlier_rms_px, max(REFINED_FLOOR_PX, REFINED_FACTOR * typical))
+        again = agreeing(best, limit)
         if not again or again == used:
             break
         used = again

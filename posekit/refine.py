@@ -294,7 +294,11 @@ def _fit_edges(
     # rho is moved back from the band's mean point: d rho = d rho' + (dn/dalpha . origin).
     variance = cost / np.maximum(counts - 7, 1)
     with np.errstate(all="ignore"):
-        inverse = np.linalg.pinv(JtJ)[:, :2, :2] * variance[:, None, None]
+        try:
+            inverse = np.linalg.inv(JtJ)[:, :2, :2]
+        except np.linalg.LinAlgError:  # a degenerate edge; its fit is refused anyway
+            inverse = np.linalg.pinv(JtJ)[:, :2, :2]
+        inverse *= variance[:, None, None]
     lever = (np.stack([-n[:, 1], n[:, 0]], -1) * origin).sum(-1)
     move = np.zeros((n_edges, 2, 2))
     move[:, 0, 0] = move[:, 1, 1] = 1.0
