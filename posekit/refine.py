@@ -435,18 +435,19 @@ def _corner_covariance(
     covariance (T, 4, 2, 2), sides independent. Corner i is where side i-1 meets side i:
     n_k . c = rho_k, so n_k . dc = d rho_k - (dn_k/dalpha . c) d alpha_k."""
     T = len(normals)
+    prev = np.roll(normals, 1, axis=1)  # side i-1 of corner i, (T, 4, 2)
+    det = prev[..., 0] * normals[..., 1] - prev[..., 1] * normals[..., 0]
+    det = np.where(np.abs(det) < 1e-12, np.nan, det)
+    # Columns of N^-1 for N = [n_{i-1}; n_i]: what a unit change of each side's rho does.
+    for_prev = np.stack([normals[..., 1], -normals[..., 0]], -1) / det[..., None]
+    for_this = np.stack([-prev[..., 1], prev[..., 0]], -1) / det[..., None]
     G = np.zeros((T, 8, 8))  # d corners / d (alpha_0, rho_0, ..., alpha_3, rho_3)
     for i in range(4):
-        sides = ((i - 1) % 4, i)
-        N = np.stack([normals[:, k] for k in sides], 1)  # (T, 2, 2), rows n_k
-        with np.errstate(all="ignore"):
-            N_inv = np.linalg.pinv(N)
-        for row, k in enumerate(sides):
+        for k, column in (((i - 1) % 4, for_prev[:, i]), (i, for_this[:, i])):
             tangent = np.stack([-normals[:, k, 1], normals[:, k, 0]], -1)
-            G[:, 2 * i : 2 * i + 2, 2 * k] = (
-                -N_inv[:, :, row] * (tangent * corners[:, i]).sum(-1)[:, None]
-            )
-            G[:, 2 * i : 2 * i + 2, 2 * k + 1] = N_inv[:, :, row]
+            lever = (tangent * corners[:, i]).sum(-1)[:, None]
+            G[:, 2 * i : 2 * i + 2, 2 * k] = -column * lever
+            G[:, 2 * i : 2 * i + 2, 2 * k + 1] = column
     L = np.zeros((T, 8, 8))
     for k in range(4):
         L[:, 2 * k : 2 * k + 2, 2 * k : 2 * k + 2] = line_cov[:, k]
