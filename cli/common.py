@@ -50,7 +50,7 @@ def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--layout",
         metavar="FILE",
-        help="tag layout (docs/layouts.md): adds one camera record per image",
+        help="tag layout (docs/layouts.md): adds a camera record per image, a body record per body",
     )
     parser.add_argument(
         "--family",

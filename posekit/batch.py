@@ -30,9 +30,10 @@ from posekit.detect import Detector
 from posekit.draw import annotate
 from posekit.errors import PosekitError
 from posekit.image import load_image
-from posekit.layout import Layout
-from posekit.locate import CameraLocation, locate_camera
-from posekit.records import SCHEMA, RecordWriter, camera_record, detection_record
+from posekit.layout import Body, Layout
+from posekit.locate import CameraLocation, body_orientation, locate_camera
+from posekit.orientation import Orientation
+from posekit.records import SCHEMA, RecordWriter, body_record, camera_record, detection_record
 
 __all__ = [
     "IMAGE_SUFFIXES",
@@ -153,6 +154,10 @@ def _process(unit: _Unit) -> UnitResult:
         located = _locate(detections)
         if located is not None:
             records += (camera_record(unit.source, unit.frame, located),)
+        records += tuple(
+            body_record(unit.source, unit.frame, body, orientation)
+            for body, orientation in _bodies(detections)
+        )
         out_dir = _WORKER["annotate_dir"]
         if out_dir is not None:
             target = Path(out_dir) / unit.name
@@ -182,8 +187,25 @@ def _locate(detections: list[Any]) -> CameraLocation | None:
     return locate_camera(detections, camera, layout)
 
 
+def _bodies(detections: list[Any]) -> list[tuple[Body, Orientation]]:
+    """Each layout body whose three tags were all seen once, with a pose, and its orientation."""
+    layout: Layout | None = _WORKER["layout"]
+    camera: Camera | None = _WORKER["camera"]
+    if layout is None or camera is None or not layout.bodies:
+        return []
+    posed = [d for d in detections if d.pose is not None]
+    out = []
+    for body in layout.bodies.values():
+        ids = (body.origin, body.nose, body.side)
+        mine = [d for d in posed if d.id in ids]
+        if sorted(d.id for d in mine) != sorted(ids):
+            continue  # a tag unseen, or an id seen twice (two families): no record
+        out.append((body, body_orientation(mine, body=body, camera=camera)))
+    return out
+
+
 def _world_axis_length(layout: Layout | None) -> float:
-    return 0.0 if layout is None else 1.5 * max(tag.size for tag in layout)
+    return 0.0 if layout is None else 1.5 * max((tag.size for tag in layout), default=0.0)
 
 
 def _name_input(unit: _Unit, message: str) -> str:

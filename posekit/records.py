@@ -11,13 +11,17 @@ from typing import Any, TextIO
 import numpy as np
 
 from posekit.detection import Detection
+from posekit.layout import Body
 from posekit.locate import CameraLocation
+from posekit.orientation import Orientation
 
 __all__ = [
+    "BODY_SCHEMA",
     "CAMERA_SCHEMA",
     "CSV_COLUMNS",
     "SCHEMA",
     "RecordWriter",
+    "body_record",
     "camera_record",
     "detection_record",
     "flatten_record",
@@ -27,6 +31,8 @@ __all__ = [
 SCHEMA = "posekit.detection/1"
 #: The camera record written per image with ``--layout``.
 CAMERA_SCHEMA = "posekit.camera/1"
+#: The body record written per image and seen layout body with ``--layout``.
+BODY_SCHEMA = "posekit.body/1"
 
 
 def _round(values: Any, digits: int = 9) -> Any:
@@ -107,6 +113,26 @@ def camera_record(image: str, frame: int | None, located: CameraLocation) -> dic
     }
 
 
+def body_record(
+    image: str, frame: int | None, body: Body, orientation: Orientation
+) -> dict[str, Any]:
+    """One JSON-ready record for one layout body's orientation in the camera frame."""
+    theta, phi, psi = orientation.as_angles(degrees=True)
+    return {
+        "schema": BODY_SCHEMA,
+        "image": image,
+        "frame": frame,
+        "body": body.name,
+        "tags": {"origin": body.origin, "nose": body.nose, "side": body.side},
+        "shape_fitted": body.points is not None,
+        "R": _round(orientation.as_matrix(), 12),
+        "abdfgh": _round(orientation.abdfgh, 12),
+        "theta_deg": float(theta),
+        "phi_deg": float(phi),
+        "psi_deg": float(psi),
+    }
+
+
 CSV_COLUMNS = (
     ["schema", "image", "frame", "family", "id"]
     + [f"c{i}{axis}" for i in range(4) for axis in "xy"]
@@ -172,7 +198,7 @@ class RecordWriter:
     def write(self, records: Iterable[dict[str, Any]]) -> None:
         for record in records:
             if self._csv is not None and record.get("schema") != SCHEMA:
-                continue  # CSV rows are detections; camera records need JSON Lines
+                continue  # CSV rows are detections; camera and body records need JSON Lines
             if self._csv is not None:
                 self._csv.writerow(flatten_record(record))
             else:

@@ -13,6 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import yaml
 
 import posekit
 from data_synth.dataset import read_truth, write_dataset
@@ -420,3 +421,42 @@ def test_layout_adds_one_camera_record_per_image_and_world_axes(tmp_path: Path) 
     for axis, color in enumerate(((0, 0, 255), (0, 255, 0))):  # world x, y (z looks at us)
         x, y = np.round(ends[0] + 0.7 * (ends[axis + 1] - ends[0])).astype(int)
         assert np.abs(picture[y, x] - color).max() < 80, (axis, picture[y, x])
+
+
+def test_layout_bodies_add_one_body_record_per_image(tmp_path: Path) -> None:
+    """A layout that declares only a body (with its shape): one posekit.body/1 record with the
+    body's orientation, as body_orientation gives it."""
+    from data_synth.render import render_scene
+    from data_synth.spec import SceneSpec, TagSpec, as_mat3, as_vec3
+    from tests.test_locate import CAMERA, ON_BODY, _body_scene
+
+    body2cam, _, camera = _body_scene((20.0, 25.0, 10.0), 4)
+    specs = []
+    for i, point in ON_BODY.items():
+        tag2cam = body2cam * posekit.Transform(np.eye(3), np.array(point) - [0.25, 0.25, 0.0])
+        specs.append(TagSpec("tag36h11", i, 0.16, as_mat3(tag2cam.R), as_vec3(tag2cam.t)))
+    spec = SceneSpec(1280, 720, CAMERA, tuple(specs), seed=4, blur_sigma=0.8, noise_sigma=3.0)
+    image, _ = render_scene(spec)
+    cv2.imwrite(str(tmp_path / "arm.png"), image)
+    camera.to_file(tmp_path / "camera.yaml")
+    body = {"name": "arm", "origin": 0, "nose": 1, "side": 2, "points": ON_BODY}
+    (tmp_path / "layout.yaml").write_text(yaml.safe_dump({"bodies": [body]}))
+    done = run(
+        "detect",
+        tmp_path / "arm.png",
+        "--camera",
+        tmp_path / "camera.yaml",
+        "--tag-size",
+        "0.16",
+        "--layout",
+        tmp_path / "layout.yaml",
+        "--quiet",
+    )
+    assert done.returncode == 0, done.stderr
+    found = records(done.stdout)
+    bodies = [r for r in found if r["schema"] == "posekit.body/1"]
+    assert len(bodies) == 1 and len(found) == 4  # three detections, no world tag: no camera
+    (record,) = bodies
+    assert record["body"] == "arm" and record["shape_fitted"] is True
+    error = np.degrees(posekit.angle_between(np.array(record["R"]), body2cam.R))
+    assert error < 0.1
