@@ -21,7 +21,7 @@ import yaml
 from posekit.errors import CameraFileError, InvalidInputError
 from posekit.validation import FloatArray, as_float_array, check_trailing_shape
 
-__all__ = ["Camera", "DistortionModel", "point_jacobian"]
+__all__ = ["Camera", "DistortionModel", "corners_jacobian", "point_jacobian"]
 
 DistortionModel = Literal["pinhole", "fisheye"]
 
@@ -495,3 +495,14 @@ def point_jacobian(f: Callable[[FloatArray], FloatArray], points: npt.ArrayLike)
         columns.append((f(pts + offset) - f(pts - offset)) / (2 * step))
     result: FloatArray = np.stack(columns, -1)
     return result
+
+
+def corners_jacobian(f: Callable[[FloatArray], FloatArray], corners: npt.ArrayLike) -> FloatArray:
+    """The Jacobian ``(..., 8, 8)`` of a pixel map applied to each of four corners
+    ``(..., 4, 2)``, in the order ``(x0, y0, ..., x3, y3)``: block diagonal, one
+    :func:`point_jacobian` block per corner. ``J @ cov @ J.T`` carries a corner covariance."""
+    D = point_jacobian(f, corners)
+    out = np.zeros(D.shape[:-3] + (8, 8))
+    for k in range(4):
+        out[..., 2 * k : 2 * k + 2, 2 * k : 2 * k + 2] = D[..., k, :, :]
+    return out

@@ -28,7 +28,6 @@ from posekit.pose import (
     estimate_pose,
     pose_covariance,
     refine_lm,
-    tag_object_points,
 )
 from posekit.transform import Transform
 from posekit.validation import FloatArray
@@ -299,12 +298,7 @@ def body_orientation(
                 "Expected a camera with a body shape: the tags' position covariances need it."
             )
         shape = _body_shape(points, ids)
-        covariances = [
-            pose_covariance(detections[i], camera)[3:, 3:]
-            if i in detections
-            else _isotropic_position_covariance(table[i], camera)
-            for i in ids
-        ]
+        covariances = [pose_covariance(detections.get(i, table[i]), camera)[3:, 3:] for i in ids]
         measured = _fit_shape(measured, covariances, shape)
     centre = measured[0]
     return Orientation.from_points(measured[1] - centre, measured[2] - centre)
@@ -321,13 +315,6 @@ def _body_shape(points: Mapping[int, npt.ArrayLike], ids: tuple[int, int, int]) 
     return np.array(
         [np.linalg.norm(p[1] - p[0]), np.linalg.norm(p[2] - p[0]), np.linalg.norm(p[2] - p[1])]
     )
-
-
-def _isotropic_position_covariance(pose: TagPose, camera: Camera) -> FloatArray:
-    """A tag pose without its detection: corners taken as isotropic (reprojection error)."""
-    corners = camera.project(pose.tag2cam.apply(tag_object_points(pose.tag_size)))
-    det = Detection("", -1, corners, corners.mean(axis=0), 0, float("nan"), "", pose=pose)
-    return pose_covariance(det, camera)[3:, 3:]
 
 
 _PAIRS = ((0, 1), (0, 2), (1, 2))

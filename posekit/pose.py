@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from posekit.camera import Camera, point_jacobian
+from posekit.camera import Camera, corners_jacobian
 from posekit.detection import Detection
 from posekit.errors import InvalidInputError
 from posekit.orientation import Orientation, angle_between
@@ -220,36 +220,45 @@ def corner_covariance_ideal(detection: Detection, camera: Camera) -> FloatArray:
     cov = np.asarray(detection.corner_covariance, dtype=np.float64)
     if not camera.has_distortion:
         return cov
-    D = point_jacobian(camera.undistort_points, detection.corners)  # (4, 2, 2)
-    block = np.zeros((8, 8))
-    for k in range(4):
-        block[2 * k : 2 * k + 2, 2 * k : 2 * k + 2] = D[k]
-    result: FloatArray = block @ cov @ block.T
+    J = corners_jacobian(camera.undistort_points, detection.corners)
+    result: FloatArray = J @ cov @ J.T
     return result
 
 
-def pose_covariance(detection: Detection, camera: Camera) -> FloatArray:
-    """Covariance (6, 6) of ``(rvec, t)`` of ``detection.pose.tag2cam`` from its corners'.
+def pose_covariance(
+    detection: Detection | TagPose, camera: Camera, corner_covariance: FloatArray | None = None
+) -> FloatArray:
+    """Covariance (6, 6) of ``(rvec, t)`` of a tag's ``tag2cam`` from its corners'.
 
     The pose is least squares on the undistorted corners, so this is the sandwich
     ``A (J' S J) A``, ``A = (J'J)^-1``, J the corners' Jacobian in (rvec, t), S the corners'
-    covariance (:func:`corner_covariance_ideal`). Its lower-right 3x3 is the covariance of the
-    tag centre in the camera frame (m^2), long along the line of sight.
+    covariance in undistorted pixels: ``corner_covariance`` if given, else that of the
+    detection (:func:`corner_covariance_ideal`); a bare TagPose without one takes isotropic
+    corners with its reprojection error as sigma. Its lower-right 3x3 is the covariance of
+    the tag centre in the camera frame (m^2), long along the line of sight.
 
     Raises
     ------
     InvalidInputError
         If the detection has no pose.
     """
-    pose = detection.pose
-    if pose is None:
-        raise InvalidInputError(
-            f"Expected a detection with a pose, got {detection.family} id {detection.id} "
-            "without one (give the detector a camera and a tag size)."
-        )
+    if isinstance(detection, TagPose):
+        pose = detection
+        if corner_covariance is None:
+            sigma = max(detection.reprojection_error, UNREFINED_CORNER_SIGMA_PX)
+            corner_covariance = np.eye(8) * sigma**2
+    else:
+        if detection.pose is None:
+            raise InvalidInputError(
+                f"Expected a detection with a pose, got {detection.family} id {detection.id} "
+                "without one (give the detector a camera and a tag size)."
+            )
+        pose = detection.pose
+        if corner_covariance is None:
+            corner_covariance = corner_covariance_ideal(detection, camera)
     obj = tag_object_points(pose.tag_size)
     _, jac = cv2.projectPoints(obj, pose.tag2cam.rvec, pose.tag2cam.t, camera.K, None)
     J = np.asarray(jac[:, :6], dtype=np.float64)
     A = np.linalg.pinv(J.T @ J)
-    result: FloatArray = A @ (J.T @ corner_covariance_ideal(detection, camera) @ J) @ A
+    result: FloatArray = A @ (J.T @ corner_covariance @ J) @ A
     return result

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from posekit.camera import Camera, point_jacobian
+from posekit.camera import Camera, corners_jacobian
 from posekit.validation import FloatArray
 
 __all__ = ["EdgeFit", "refine_corners", "refine_quads"]
@@ -39,7 +39,8 @@ _BLOCK = 64
 _TOLERANCE_PX = 2e-4  # stop when no line moves further over its band
 #: Smallest cell (pixels) whose sides are fitted: below it the band cannot avoid the data bits.
 MIN_CELL_PX = 3.5
-#: Largest corner move accepted from a fit (pixels): the detectors are better than this.
+#: Largest corner move accepted from a fit (pixels). The detectors are better than this, but
+#: at the rim of a fisheye image (straight lines in a curved image) only just.
 MAX_SHIFT_PX = 2.0
 #: Fitted edge width s must lie in this range (pixels) for a side to count as fitted.
 _BLUR_RANGE = (0.1, 3.0)
@@ -401,11 +402,8 @@ def refine_quads(
     if use_camera is not None:
         ideal_corners = np.nan_to_num(refined)
         refined = use_camera.project_ideal(ideal_corners)
-        D = point_jacobian(use_camera.project_ideal, ideal_corners)  # (T, 4, 2, 2)
-        blocks = np.zeros((len(quads), 8, 8))
-        for k in range(4):
-            blocks[:, 2 * k : 2 * k + 2, 2 * k : 2 * k + 2] = D[:, k]
-        corner_cov = blocks @ corner_cov @ blocks.transpose(0, 2, 1)
+        J = corners_jacobian(use_camera.project_ideal, ideal_corners)  # (T, 8, 8)
+        corner_cov = J @ corner_cov @ J.transpose(0, 2, 1)
     results = []
     for i in range(len(quads)):
         shift = float(np.linalg.norm(refined[i] - quads[i], axis=1).max())
