@@ -3,8 +3,8 @@
 ``locate_camera`` solves for ``cam2world`` from all layout tags' corners jointly:
 hypotheses from each tag's two IPPE poses, the one most tags agree with (a RANSAC over tags,
 exhaustive since there are few), then Levenberg-Marquardt on the agreeing tags' corners (and a
-re-check against the refined residuals' own spread), with
-its covariance from the Jacobian and the corners' covariance from their edge fits.
+re-check against the refined residuals' own spread). Its covariance comes from the Jacobian and
+the corners' covariance from their edge fits.
 """
 
 from __future__ import annotations
