@@ -206,6 +206,13 @@ def estimate_pose(detection: Detection, camera: Camera, tag_size: float) -> TagP
 UNREFINED_CORNER_SIGMA_PX = 0.05
 
 
+def _isotropic_corner_covariance(reprojection_error: float) -> FloatArray:
+    """Corners without a covariance of their own: isotropic, sigma the reprojection error
+    (at least ``UNREFINED_CORNER_SIGMA_PX``)."""
+    sigma = max(float(reprojection_error), UNREFINED_CORNER_SIGMA_PX)
+    return np.eye(8) * sigma**2
+
+
 def corner_covariance_ideal(detection: Detection, camera: Camera) -> FloatArray:
     """The (8, 8) covariance of a detection's corners in undistorted (ideal) pixels.
 
@@ -215,8 +222,7 @@ def corner_covariance_ideal(detection: Detection, camera: Camera) -> FloatArray:
     """
     if detection.corner_covariance is None:
         rms = detection.pose.reprojection_error if detection.pose is not None else 0.0
-        sigma = max(float(rms), UNREFINED_CORNER_SIGMA_PX)
-        return np.eye(8) * sigma**2
+        return _isotropic_corner_covariance(rms)
     cov = np.asarray(detection.corner_covariance, dtype=np.float64)
     if not camera.has_distortion:
         return cov
@@ -245,8 +251,7 @@ def pose_covariance(
     if isinstance(detection, TagPose):
         pose = detection
         if corner_covariance is None:
-            sigma = max(detection.reprojection_error, UNREFINED_CORNER_SIGMA_PX)
-            corner_covariance = np.eye(8) * sigma**2
+            corner_covariance = _isotropic_corner_covariance(detection.reprojection_error)
     else:
         if detection.pose is None:
             raise InvalidInputError(

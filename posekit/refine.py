@@ -398,9 +398,9 @@ def refine_quads(
     ok_tag: npt.NDArray[np.bool_] = np.asarray(
         ok.reshape(-1, 4).all(axis=1) & np.isfinite(refined).all(axis=(1, 2))
     )
-    corner_cov = _corner_covariance(n_fit, np.nan_to_num(refined), line_cov.reshape(-1, 4, 2, 2))
+    ideal_corners = np.nan_to_num(refined)
+    corner_cov = _corner_covariance(n_fit, ideal_corners, line_cov.reshape(-1, 4, 2, 2))
     if use_camera is not None:
-        ideal_corners = np.nan_to_num(refined)
         refined = use_camera.project_ideal(ideal_corners)
         J = corners_jacobian(use_camera.project_ideal, ideal_corners)  # (T, 8, 8)
         corner_cov = J @ corner_cov @ J.transpose(0, 2, 1)
