@@ -281,13 +281,25 @@ class Camera:
     def project(self, points_cam: npt.ArrayLike) -> FloatArray:
         """Camera-frame points ``(..., 3)`` to distorted pixel coordinates ``(..., 2)``."""
         pts = check_trailing_shape(as_float_array(points_cam, "points"), "points", (3,))
-        flat = np.ascontiguousarray(pts.reshape(-1, 1, 3))
         zero = np.zeros(3)
+        return self.project_posed(pts.reshape(-1, 3), zero, zero).reshape(pts.shape[:-1] + (2,))
+
+    def project_posed(
+        self, points: npt.ArrayLike, rvec: npt.ArrayLike, tvec: npt.ArrayLike
+    ) -> FloatArray:
+        """Points ``(N, 3)`` of a frame placed by OpenCV's ``rvec, tvec`` (the frame to the
+        camera, as ``solvePnP`` returns it) to distorted pixels ``(N, 2)``, in one OpenCV call.
+
+        For the inner loops of pose estimation: the arrays are not validated.
+        """
+        flat = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 1, 3)
+        r = np.asarray(rvec, dtype=np.float64)
+        t = np.asarray(tvec, dtype=np.float64)
         if self.model == "fisheye":
-            out, _ = cv2.fisheye.projectPoints(flat, zero, zero, self.K, self.dist)
+            out, _ = cv2.fisheye.projectPoints(flat, r, t, self.K, self.dist)
         else:
-            out, _ = cv2.projectPoints(flat, zero, zero, self.K, self.dist)
-        result: FloatArray = np.asarray(out, dtype=np.float64).reshape(pts.shape[:-1] + (2,))
+            out, _ = cv2.projectPoints(flat, r, t, self.K, self.dist)
+        result: FloatArray = np.asarray(out, dtype=np.float64).reshape(-1, 2)
         return result
 
     def project_ideal(self, ideal: npt.ArrayLike) -> FloatArray:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Protocol
 
@@ -80,7 +81,10 @@ class Detection:
         )
 
     def with_pose(self, pose: TagPose | None) -> Detection:
-        return replace(self, pose=pose)
+        """A copy with ``pose`` (the arrays, read-only, are shared rather than copied)."""
+        out = copy.copy(self)
+        object.__setattr__(out, "pose", pose)
+        return out
 
     def __repr__(self) -> str:
         c = self.center

@@ -269,6 +269,16 @@ def _matrix_block(p: FloatArray, out: FloatArray) -> None:
 
 def _matrix_from_abdfgh(p: FloatArray) -> FloatArray:
     """Rotation matrices ``(..., 3, 3)`` from component-first a..h ``p`` (6, ...)."""
+    if p.shape == (6,):  # one pose: ``_matrix_block``'s operations on Python floats
+        a, b, d, f, g, h = p.tolist()
+        af, bf = a * f, b * f
+        return np.array(
+            [
+                [a * d, -(g * b + h * af), h * b - g * af],
+                [b * d, g * a - h * bf, -(h * a + g * bf)],
+                [f, h * d, g * d],
+            ]
+        )
     shape = p.shape[1:]
     flat = p.reshape(6, -1)
     n = flat.shape[1]

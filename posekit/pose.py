@@ -8,11 +8,13 @@ centre, x to the printed right, y to the printed top, z out of the face towards 
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 
 from posekit.camera import Camera, corners_jacobian
 from posekit.detection import Detection
@@ -117,9 +119,35 @@ class TagPose:
         )
 
 
-def _rms_error(camera: Camera, tag2cam: Transform, obj: FloatArray, pixels: FloatArray) -> float:
-    projected = camera.project(tag2cam.apply(obj))
-    return float(np.sqrt(((projected - pixels) ** 2).sum(axis=1).mean()))
+def _rms_error(
+    camera: Camera, rvec: npt.ArrayLike, tvec: npt.ArrayLike, obj: FloatArray, pixels: FloatArray
+) -> float:
+    """RMS distance (pixels) from the projections of ``obj`` placed by ``rvec, tvec`` to
+    ``pixels`` (N, 2), in the distorted image."""
+    d = camera.project_posed(obj, rvec, tvec) - pixels
+    return math.sqrt(float(np.einsum("ij,ij->", d, d)) / len(d))
+
+
+def _refine_lm_rvec(
+    points: FloatArray,
+    ideal: FloatArray,
+    K: FloatArray,
+    rvec: npt.ArrayLike,
+    tvec: npt.ArrayLike,
+    iterations: int = 50,
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`refine_lm` on OpenCV's ``rvec, tvec``; returns them refined, (3, 1) each."""
+    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, iterations, 1e-12)
+    rvec_out, tvec_out = cv2.solvePnPRefineLM(
+        np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 1, 3),
+        np.ascontiguousarray(ideal, dtype=np.float64).reshape(-1, 1, 2),
+        K,
+        None,
+        np.array(rvec, dtype=np.float64).reshape(3, 1),
+        np.array(tvec, dtype=np.float64).reshape(3, 1),
+        criteria=criteria,
+    )
+    return np.asarray(rvec_out, dtype=np.float64), np.asarray(tvec_out, dtype=np.float64)
 
 
 def refine_lm(
@@ -127,15 +155,7 @@ def refine_lm(
 ) -> Transform:
     """Levenberg-Marquardt on the reprojection error of ``points`` (N, 3) in the source frame
     against undistorted pixels ``ideal`` (N, 2), from ``start`` (source to camera)."""
-    rvec, tvec = cv2.solvePnPRefineLM(
-        np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 1, 3),
-        np.ascontiguousarray(ideal, dtype=np.float64).reshape(-1, 1, 2),
-        camera.K,
-        None,
-        start.rvec.reshape(3, 1).copy(),
-        start.t.reshape(3, 1).copy(),
-        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, iterations, 1e-12),
-    )
+    rvec, tvec = _refine_lm_rvec(points, ideal, camera.K, start.rvec, start.t, iterations)
     return Transform.from_rvec_tvec(rvec, tvec)
 
 
@@ -165,16 +185,18 @@ def estimate_pose(detection: Detection, camera: Camera, tag_size: float) -> TagP
     n, rvecs, tvecs, _errs = cv2.solvePnPGeneric(
         obj, ideal, camera.K, None, flags=cv2.SOLVEPNP_IPPE_SQUARE
     )
-    candidates = [Transform.from_rvec_tvec(r, t) for r, t in zip(rvecs[:n], tvecs[:n], strict=True)]
-    solutions = sorted(
-        (PoseSolution(c, _rms_error(camera, c, obj, pixels)) for c in candidates),
-        key=lambda s: s.reprojection_error,
+    ranked = sorted(
+        (_rms_error(camera, r, t, obj, pixels), i)
+        for i, (r, t) in enumerate(zip(rvecs[:n], tvecs[:n], strict=True))
     )
-    best = solutions[0].tag2cam
-    refined = refine_lm(obj, ideal, camera, best)
-    error = _rms_error(camera, refined, obj, pixels)
-    if error > solutions[0].reprojection_error:  # LM never makes it worse; keep IPPE's if so
-        refined, error = best, solutions[0].reprojection_error
+    solutions = [PoseSolution(Transform.from_rvec_tvec(rvecs[i], tvecs[i]), e) for e, i in ranked]
+    best = ranked[0][1]
+    rvec, tvec = _refine_lm_rvec(obj, ideal, camera.K, rvecs[best], tvecs[best])
+    error = _rms_error(camera, rvec, tvec, obj, pixels)
+    if error > ranked[0][0]:  # LM never makes it worse; keep IPPE's if so
+        refined, error = solutions[0].tag2cam, ranked[0][0]
+    else:
+        refined = Transform.from_rvec_tvec(rvec, tvec)
     if len(solutions) > 1 and solutions[1].reprojection_error > 0:
         ambiguity = solutions[0].reprojection_error / solutions[1].reprojection_error
     else:

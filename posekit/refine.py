@@ -36,7 +36,11 @@ _LEVEL_CLEARANCE_PX = 1.0
 _BLUR_START_PX = 0.8
 #: Pixels per block of the fit's padded layout (one edge per block).
 _BLOCK = 64
-_TOLERANCE_PX = 2e-4  # stop when no line moves further over its band
+#: Stop when no line moves further than this over its band (pixels). The last step taken is
+#: this small, and the one it leaves is far smaller: against a 2e-4 px stop, the corners of
+#: the bench's 800 tags moved by 3e-6 px (median), 5.5e-4 px at most, for a quarter fewer
+#: iterations.
+_TOLERANCE_PX = 3e-3
 #: Smallest cell (pixels) whose sides are fitted: below it the band cannot avoid the data bits.
 MIN_CELL_PX = 3.5
 #: Largest corner move accepted from a fit (pixels). The detectors are better than this, but
@@ -106,8 +110,7 @@ def _band(
     valid = (np.arange(steps)[None, :] < count[:, None])[:, :, None]
     valid = np.broadcast_to(valid, b.shape).reshape(len(p), -1)
     valid = valid & (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
-    xi = np.clip(x, 0, w - 1).astype(np.intp)
-    yi = np.clip(y, 0, h - 1).astype(np.intp)
+    flat = np.clip(y, 0, h - 1).astype(np.intp) * w + np.clip(x, 0, w - 1).astype(np.intp)
     if camera is not None:
         ideal = camera.undistort_points(np.stack([x, y], -1).reshape(-1, 2)).reshape(x.shape + (2,))
         x, y = ideal[..., 0], ideal[..., 1]
@@ -120,7 +123,7 @@ def _band(
     tau = (rel_x * ux + rel_y * uy) / length[:, None]
     lo = (margin / length)[:, None]
     valid &= (np.abs(dist) <= width[:, None]) & (tau >= lo) & (tau <= 1.0 - lo)
-    values = gray[yi[valid], xi[valid]].astype(np.float64)
+    values = gray.reshape(-1)[flat[valid]].astype(np.float64)
     coords = np.stack([x[valid], y[valid]], -1)
     edge = np.nonzero(valid)[0]  # row-major: sorted by edge
     return coords, values, edge, 2.0 * tau[valid] - 1.0
@@ -274,12 +277,15 @@ def _fit_edges(
         trial = params + step
         r_t, z_t, cdf_t, cost_t = evaluate(trial)
         better = (cost_t < cost) & (trial[:, 6] > 0.05) & np.isfinite(cost_t)
-        params = np.where(better[:, None], trial, params)
-        take = better[owner][:, None]
-        residual = np.where(take, r_t, residual)
-        z = np.where(take, z_t, z)
-        cdf = np.where(take, cdf_t, cdf)
-        cost = np.where(better, cost_t, cost)
+        if better.all():  # the common case: no merging
+            params, residual, z, cdf, cost = trial, r_t, z_t, cdf_t, cost_t
+        else:
+            params = np.where(better[:, None], trial, params)
+            take = better[owner][:, None]
+            residual = np.where(take, r_t, residual)
+            z = np.where(take, z_t, z)
+            cdf = np.where(take, cdf_t, cdf)
+            cost = np.where(better, cost_t, cost)
         lam = np.where(better, np.maximum(lam / 10.0, 1e-9), lam * 10.0)
         # Converged: no line moves by more than the tolerance over its band (a rejected step
         # of a converged edge is as small, so it counts too).
@@ -439,17 +445,19 @@ def _corner_covariance(
     # Columns of N^-1 for N = [n_{i-1}; n_i]: what a unit change of each side's rho does.
     for_prev = np.stack([normals[..., 1], -normals[..., 0]], -1) / det[..., None]
     for_this = np.stack([-prev[..., 1], prev[..., 0]], -1) / det[..., None]
-    G = np.zeros((T, 8, 8))  # d corners / d (alpha_0, rho_0, ..., alpha_3, rho_3)
-    for i in range(4):
-        for k, column in (((i - 1) % 4, for_prev[:, i]), (i, for_this[:, i])):
-            tangent = np.stack([-normals[:, k, 1], normals[:, k, 0]], -1)
-            lever = (tangent * corners[:, i]).sum(-1)[:, None]
-            G[:, 2 * i : 2 * i + 2, 2 * k] = -column * lever
-            G[:, 2 * i : 2 * i + 2, 2 * k + 1] = column
-    L = np.zeros((T, 8, 8))
-    for k in range(4):
-        L[:, 2 * k : 2 * k + 2, 2 * k : 2 * k + 2] = line_cov[:, k]
-    result: FloatArray = G @ L @ G.transpose(0, 2, 1)
+    tangent = np.stack([-normals[..., 1], normals[..., 0]], -1)  # of each side, (T, 4, 2)
+    lever_this = (tangent * corners).sum(-1)[..., None]  # side i at corner i
+    lever_prev = (np.roll(tangent, 1, axis=1) * corners).sum(-1)[..., None]  # side i-1
+    # G[t, i, k, p, c]: d corner_i coordinate c / d side_k parameter p (alpha, rho).
+    G = np.zeros((T, 4, 4, 2, 2))
+    i = np.arange(4)
+    G[:, i, (i - 1) % 4, 0] = -for_prev * lever_prev
+    G[:, i, (i - 1) % 4, 1] = for_prev
+    G[:, i, i, 0] = -for_this * lever_this
+    G[:, i, i, 1] = for_this
+    by_side = G.transpose(0, 2, 1, 4, 3).reshape(T, 4, 8, 2)  # (T, side, corner coord, param)
+    per_side = by_side @ line_cov @ by_side.transpose(0, 1, 3, 2)  # (T, 4, 8, 8)
+    result: FloatArray = per_side.sum(axis=1)
     return result
 
 
