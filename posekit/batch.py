@@ -145,35 +145,62 @@ def _init_worker(config: DetectorConfig, annotate_dir: str | None) -> None:
     _WORKER["annotate_dir"] = annotate_dir
 
 
-def _process(unit: _Unit) -> UnitResult:
+def _process_chunk(units: Sequence[_Unit]) -> list[UnitResult]:
+    """Several consecutive images: each is read and searched on its own (a bad one fails
+    alone), their tags are refined together (``Detector.finish``), then each is recorded."""
     detector: Detector = _WORKER["detector"]
+    results: list[UnitResult | None] = [None] * len(units)
+    found = []
+    for i, unit in enumerate(units):
+        try:
+            if unit.frame == -1:
+                raise PosekitError(f"{unit.source}: not a readable video.")
+            image = unit.image if unit.image is not None else load_image(unit.source)
+            found.append((i, image, detector.find(image)))
+        except (PosekitError, OSError, cv2.error) as exc:
+            results[i] = _failed(unit, exc)
     try:
-        image = unit.image if unit.image is not None else load_image(unit.source)
-        detections = detector.detect(image)
-        records = tuple(detection_record(unit.source, unit.frame, d) for d in detections)
-        located = _locate(detections)
-        if located is not None:
-            records += (camera_record(unit.source, unit.frame, located),)
-        records += tuple(
-            body_record(unit.source, unit.frame, body, orientation)
-            for body, orientation in _bodies(detections)
+        finished = detector.finish([f for _i, _image, f in found])
+    except (PosekitError, OSError, cv2.error):
+        finished = None  # one of them is at fault: finish them one by one
+    for k, (i, image, f) in enumerate(found):
+        try:
+            detections = finished[k] if finished is not None else detector.finish([f])[0]
+            results[i] = _record(units[i], image, detections)
+        except (PosekitError, OSError, cv2.error) as exc:
+            results[i] = _failed(units[i], exc)
+    return [r for r in results if r is not None]
+
+
+def _failed(unit: _Unit, exc: BaseException) -> UnitResult:
+    frame = None if unit.frame == -1 else unit.frame
+    return UnitResult(unit.source, frame, error=_name_input(unit, str(exc)))
+
+
+def _record(unit: _Unit, image: npt.NDArray[Any], detections: list[Any]) -> UnitResult:
+    """One image's records (and its annotated copy, when annotating)."""
+    records = tuple(detection_record(unit.source, unit.frame, d) for d in detections)
+    located = _locate(detections)
+    if located is not None:
+        records += (camera_record(unit.source, unit.frame, located),)
+    records += tuple(
+        body_record(unit.source, unit.frame, body, orientation)
+        for body, orientation in _bodies(detections)
+    )
+    out_dir = _WORKER["annotate_dir"]
+    if out_dir is not None:
+        target = Path(out_dir) / unit.name
+        target.parent.mkdir(parents=True, exist_ok=True)
+        drawn = annotate(
+            image if image.dtype == np.uint8 else _to8(image),
+            detections,
+            _WORKER["camera"],
+            world2cam=None if located is None else located.cam2world.inv(),
+            world_axis_length=_world_axis_length(_WORKER["layout"]),
         )
-        out_dir = _WORKER["annotate_dir"]
-        if out_dir is not None:
-            target = Path(out_dir) / unit.name
-            target.parent.mkdir(parents=True, exist_ok=True)
-            drawn = annotate(
-                image if image.dtype == np.uint8 else _to8(image),
-                detections,
-                _WORKER["camera"],
-                world2cam=None if located is None else located.cam2world.inv(),
-                world_axis_length=_world_axis_length(_WORKER["layout"]),
-            )
-            if not cv2.imwrite(str(target), drawn):
-                raise PosekitError(f"{target}: could not write the annotated image.")
-        return UnitResult(unit.source, unit.frame, records)
-    except (PosekitError, OSError, cv2.error) as exc:
-        return UnitResult(unit.source, unit.frame, error=_name_input(unit, str(exc)))
+        if not cv2.imwrite(str(target), drawn):
+            raise PosekitError(f"{target}: could not write the annotated image.")
+    return UnitResult(unit.source, unit.frame, records)
 
 
 def _locate(detections: list[Any]) -> CameraLocation | None:
@@ -272,6 +299,17 @@ def _units(items: Iterable[tuple[str, str]], every: int) -> Iterator[_Unit]:
             capture.release()
 
 
+def _chunks(units: Iterable[_Unit], size: int) -> Iterator[list[_Unit]]:
+    chunk: list[_Unit] = []
+    for unit in units:
+        chunk.append(unit)
+        if len(chunk) == size:
+            yield chunk
+            chunk = []
+    if chunk:
+        yield chunk
+
+
 def _worker_context() -> multiprocessing.context.BaseContext:
     """How worker processes start: forked from a clean server that has imported posekit.
 
@@ -287,10 +325,9 @@ def _worker_context() -> multiprocessing.context.BaseContext:
     return context
 
 
-def _process_or_fail(unit: _Unit) -> UnitResult:
-    if unit.frame == -1:
-        return UnitResult(unit.source, None, error=f"{unit.source}: not a readable video.")
-    return _process(unit)
+#: Images per task: their tags are refined in one fit. Four images of four tags saved about
+#: 0.5 ms per image (bench/pipeline.py); more makes the fit's arrays outgrow the cache.
+CHUNK = 4
 
 
 def run_batch(
@@ -323,15 +360,15 @@ def run_batch(
                 initializer=_init_worker,
                 initargs=(config, out_dir),
             )
-    window = max(2, 4 * max(1, workers))
-    pending: deque[Future[UnitResult]] = deque()
+    window = max(2, 2 * max(1, workers))  # chunks in flight
+    pending: deque[Future[list[UnitResult]]] = deque()
     try:
-        for unit in _units(items, every):
-            pending.append(executor.submit(_process_or_fail, unit))
+        for chunk in _chunks(_units(items, every), CHUNK):
+            pending.append(executor.submit(_process_chunk, chunk))
             while len(pending) >= window:
-                yield pending.popleft().result()
+                yield from pending.popleft().result()
         while pending:
-            yield pending.popleft().result()
+            yield from pending.popleft().result()
     finally:
         if own:
             executor.shutdown(wait=True, cancel_futures=True)

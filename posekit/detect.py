@@ -14,9 +14,9 @@ from posekit.camera import Camera
 from posekit.detection import Backend, Detection
 from posekit.errors import InvalidInputError
 from posekit.families import get_family
-from posekit.image import to_gray
+from posekit.image import GrayImage, to_gray
 from posekit.pose import estimate_pose
-from posekit.refine import refine_quads
+from posekit.refine import refine_quads_many
 from posekit.validation import check_positive
 
 __all__ = ["BACKENDS", "Detector", "TagSizes", "detect"]
@@ -95,7 +95,6 @@ class Detector:
             self._backend = BACKENDS[backend](self.families, **options)
         except TypeError as exc:
             raise InvalidInputError(f"Unknown option for the {backend} backend: {exc}") from exc
-        self._lock = threading.Lock()
 
     def size_for(self, family: str, marker_id: int) -> float | None:
         """The tag size for one marker, or None when none was given."""
@@ -110,23 +109,48 @@ class Detector:
         Returns detections sorted by family and id, with refined corners and, when a camera
         and a size are known, a pose.
         """
+        return self.finish([self.find(image)])[0]
+
+    def detect_many(self, images: Sequence[Any]) -> list[list[Detection]]:
+        """:meth:`detect` for several images: the same detections, faster, since the sides of
+        all their tags are fitted in one batch (``posekit.refine.refine_quads_many``).
+
+        A bad image raises for the call; ``posekit detect`` keeps the others (it uses
+        :meth:`find` per image, then :meth:`finish`).
+        """
+        return self.finish([self.find(image) for image in images])
+
+    def find(self, image: Any) -> tuple[GrayImage, list[Detection]]:
+        """The first half of :meth:`detect`: the image in gray, checked against the camera,
+        and the backend's detections (not refined, no pose)."""
         gray = to_gray(image)
         if self.camera is not None:
             self.camera.check_image_size(gray.shape[1], gray.shape[0])
-        detections = self._backend.detect(gray)
-        if self.refine and detections:
-            fits = refine_quads(
-                gray,
-                np.array([d.corners for d in detections]),
-                [self._cells[d.family] for d in detections],
+        return gray, self._backend.detect(gray)
+
+    def finish(self, found: Sequence[tuple[GrayImage, list[Detection]]]) -> list[list[Detection]]:
+        """The second half of :meth:`detect`, for images from :meth:`find`: corners refined
+        (all images' tags in one fit), poses, and the order."""
+        batch = [list(detections) for _gray, detections in found]
+        if self.refine and any(batch):
+            fits = refine_quads_many(
+                [gray for gray, _detections in found],
+                [np.array([d.corners for d in ds]).reshape(-1, 4, 2) for ds in batch],
+                [[self._cells[d.family] for d in ds] for ds in batch],
                 self.camera,
             )
-            detections = [
-                d.with_corners(fit.corners, refined=True, covariance=fit.covariance)
-                if fit.ok
-                else d
-                for d, fit in zip(detections, fits, strict=True)
+            batch = [
+                [
+                    d.with_corners(fit.corners, refined=True, covariance=fit.covariance)
+                    if fit.ok
+                    else d
+                    for d, fit in zip(ds, image_fits, strict=True)
+                ]
+                for ds, image_fits in zip(batch, fits, strict=True)
             ]
+        return [self._posed(ds) for ds in batch]
+
+    def _posed(self, detections: list[Detection]) -> list[Detection]:
         out: list[Detection] = []
         for det in detections:
             size = self.size_for(det.family, det.id)

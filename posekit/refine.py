@@ -17,6 +17,8 @@ Everything is in OpenCV's pixel convention (``docs/conventions.md``).
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,7 +27,7 @@ import numpy.typing as npt
 from posekit.camera import Camera, corners_jacobian
 from posekit.validation import FloatArray
 
-__all__ = ["EdgeFit", "refine_corners", "refine_quads"]
+__all__ = ["EdgeFit", "refine_corners", "refine_quads", "refine_quads_many"]
 
 _F = np.float32
 Float32Array = npt.NDArray[np.float32]
@@ -40,7 +42,7 @@ _BLOCK = 64
 #: this small, and the one it leaves is far smaller: against a 2e-4 px stop, the corners of
 #: the bench's 800 tags moved by 3e-6 px (median), 5.5e-4 px at most, for a quarter fewer
 #: iterations.
-_TOLERANCE_PX = 3e-3
+_TOLERANCE_PX = 5e-4
 #: Smallest cell (pixels) whose sides are fitted: below it the band cannot avoid the data bits.
 MIN_CELL_PX = 3.5
 #: Largest corner move accepted from a fit (pixels). The detectors are better than this, but
@@ -68,65 +70,83 @@ class EdgeFit:
 
 
 def _band(
-    gray: npt.NDArray[np.generic],
+    grays: Sequence[npt.NDArray[np.generic]],
+    image: npt.NDArray[np.intp],
     p: FloatArray,
     q: FloatArray,
     width: FloatArray,
     margin: FloatArray,
     camera: Camera | None,
 ) -> tuple[FloatArray, FloatArray, npt.NDArray[np.intp], FloatArray]:
-    """Pixels near each segment p_e q_e (E segments, ideal coordinates).
+    """Pixels near each segment p_e q_e (E segments, ideal coordinates) of image ``image[e]``.
 
-    Pixels are enumerated in the image along the segment's major axis (a fixed number of
-    rows or columns per step), so that every segment yields a same-shaped block.
-    Returns, flat over all usable pixels P, their ideal coordinates (P, 2), intensities (P,),
-    segment index (P,), sorted, and position along the segment (P,), -1 at p to 1 at q.
+    Pixels are enumerated in the image along the segment's major axis, a run of rows (or
+    columns) across the line per step; the steps of all segments are laid end to end, so no
+    segment is padded to another's length. Segments come grouped by image. Returns, flat
+    over all usable pixels P, their ideal coordinates (P, 2), intensities (P,), segment index
+    (P,), sorted, and position along the segment (P,), -1 at p to 1 at q.
     """
-    h, w = gray.shape[:2]
+    n = len(p)
     if camera is not None:
         pq = camera.project_ideal(np.concatenate([p, q]))
-        p_img, q_img = pq[: len(p)], pq[len(p) :]
+        p_img, q_img = pq[:n], pq[n:]
     else:
         p_img, q_img = p, q
     delta = q_img - p_img
     horizontal = np.abs(delta[:, 0]) >= np.abs(delta[:, 1])
     major = np.where(horizontal, 0, 1)
-    rows = np.arange(len(p))
+    rows = np.arange(n)
     a_p, a_q = p_img[rows, major], q_img[rows, major]
     b_p, b_q = p_img[rows, 1 - major], q_img[rows, 1 - major]
     a_lo = np.ceil(np.minimum(a_p, a_q))
     span = np.floor(np.maximum(a_p, a_q)) - a_lo + 1
     stride = np.maximum(1.0, np.ceil(span / _MAX_STEPS))
-    count = np.ceil(span / stride).astype(int)
-    steps = int(max(1, count.max()))
-    half = int(np.ceil(width.max() * np.sqrt(2.0))) + 1
-    a = a_lo[:, None] + np.arange(steps)[None, :] * stride[:, None]  # (E, M)
+    count = np.maximum(np.ceil(span / stride), 0).astype(np.intp)
+    # Steps: (segment, position along it), laid end to end over all segments.
+    step_edge = np.repeat(rows, count)
+    step = np.arange(len(step_edge)) - np.repeat(np.cumsum(count) - count, count)
+    a = a_lo[step_edge] + step * stride[step_edge]
     slope = (b_q - b_p) / np.where(a_q == a_p, 1.0, a_q - a_p)
-    b_line = b_p[:, None] + (a - a_p[:, None]) * slope[:, None]
-    b = np.round(b_line)[:, :, None] + np.arange(-half, half + 1)[None, None, :]  # (E, M, K)
-    a3 = np.broadcast_to(a[:, :, None], b.shape)
-    x = np.where(horizontal[:, None, None], a3, b).reshape(len(p), -1)
-    y = np.where(horizontal[:, None, None], b, a3).reshape(len(p), -1)
-    valid = (np.arange(steps)[None, :] < count[:, None])[:, :, None]
-    valid = np.broadcast_to(valid, b.shape).reshape(len(p), -1)
-    valid = valid & (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
+    b_line = np.round(b_p[step_edge] + (a - a_p[step_edge]) * slope[step_edge])
+    # Pixels: a run across the line per step (S, K), wide enough for the widest band at 45
+    # degrees (with a lens the run is in image pixels, the width in ideal ones: as wide).
+    half = int(np.ceil(width.max() * np.sqrt(2.0))) + 1
+    offset = np.arange(-half, half + 1, dtype=np.float64)
+    across = b_line[:, None] + offset  # (S, K)
+    along_run = np.broadcast_to(a[:, None], across.shape)
+    flip = horizontal[step_edge][:, None]
+    x = np.where(flip, along_run, across)
+    y = np.where(flip, across, along_run)
+    sizes = np.array([g.shape[:2] for g in grays], dtype=np.intp)  # (rows, columns)
+    h = sizes[image, 0][step_edge][:, None]
+    w = sizes[image, 1][step_edge][:, None]
+    inside = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
     flat = np.clip(y, 0, h - 1).astype(np.intp) * w + np.clip(x, 0, w - 1).astype(np.intp)
     if camera is not None:
-        ideal = camera.undistort_points(np.stack([x, y], -1).reshape(-1, 2)).reshape(x.shape + (2,))
-        x, y = ideal[..., 0], ideal[..., 1]
+        ideal = camera.undistort_points(np.stack([x[inside], y[inside]], -1))
+        x = np.zeros_like(x)
+        y = np.zeros_like(y)
+        x[inside], y[inside] = ideal[:, 0], ideal[:, 1]
     along = q - p
     length = np.sqrt((along * along).sum(-1))
-    ux, uy = (along / length[:, None]).T[:, :, None]  # unit direction, (E, 1) each
-    px, py = p.T[:, :, None]
-    rel_x, rel_y = x - px, y - py
-    dist = rel_x * uy - rel_y * ux  # signed distance to the line through p and q
-    tau = (rel_x * ux + rel_y * uy) / length[:, None]
-    lo = (margin / length)[:, None]
-    valid &= (np.abs(dist) <= width[:, None]) & (tau >= lo) & (tau <= 1.0 - lo)
-    values = gray.reshape(-1)[flat[valid]].astype(np.float64)
-    coords = np.stack([x[valid], y[valid]], -1)
-    edge = np.nonzero(valid)[0]  # row-major: sorted by edge
-    return coords, values, edge, 2.0 * tau[valid] - 1.0
+    ux, uy = (along / length[:, None]).T
+    rel_x = x - p[step_edge, 0][:, None]
+    rel_y = y - p[step_edge, 1][:, None]
+    dist = rel_x * uy[step_edge][:, None] - rel_y * ux[step_edge][:, None]
+    tau = (rel_x * ux[step_edge][:, None] + rel_y * uy[step_edge][:, None]) / length[step_edge][
+        :, None
+    ]
+    lo = (margin / length)[step_edge][:, None]
+    keep = inside & (np.abs(dist) <= width[step_edge][:, None]) & (tau >= lo) & (tau <= 1.0 - lo)
+    flat = flat[keep]
+    edge = np.broadcast_to(step_edge[:, None], keep.shape)[keep]
+    values = np.empty(len(edge))
+    # The segments of one image are consecutive, so are their pixels.
+    bounds = np.searchsorted(image[edge], np.arange(len(grays) + 1))
+    for i, gray in enumerate(grays):
+        part = slice(bounds[i], bounds[i + 1])
+        values[part] = gray.reshape(-1)[flat[part]]
+    return np.stack([x[keep], y[keep]], -1), values, edge, 2.0 * tau[keep] - 1.0
 
 
 def _gauss_cdf(z: Float32Array) -> Float32Array:
@@ -181,15 +201,17 @@ def _fit_edges(
     """
     n_edges = len(rho)
     counts = np.bincount(edge, minlength=n_edges)
-    blocks = -(-counts // _BLOCK)
+    blocks = np.maximum(-(-counts // _BLOCK), 1)  # at least one (then empty) block per edge
     first_block = np.concatenate([[0], np.cumsum(blocks)[:-1]])
     first_pixel = np.concatenate([[0], np.cumsum(counts)[:-1]])
     within = np.arange(len(edge)) - first_pixel[edge]
     row, slot = first_block[edge] + within // _BLOCK, within % _BLOCK
     n_blocks = max(1, int(blocks.sum()))
     owner = np.repeat(np.arange(n_edges), blocks)  # the edge of each block
-    to_edges = np.zeros((n_edges, n_blocks))  # block sums -> edge sums, as a matrix product
-    to_edges[owner, np.arange(len(owner))] = 1.0
+
+    def to_edges(x: npt.NDArray[np.floating]) -> FloatArray:
+        """Sums over each edge's blocks of per-block rows ``x`` (n_blocks, ...), in float64."""
+        return np.add.reduceat(x.astype(np.float64), first_block, axis=0)
 
     def pad(x: FloatArray) -> Float32Array:
         out = np.zeros((n_blocks, _BLOCK), np.float32)
@@ -244,7 +266,7 @@ def _fit_edges(
             values_p - pb[:, 2:3] - pb[:, 3:4] * tau_p - (pb[:, 4:5] + pb[:, 5:6] * tau_p) * cdf
         )
         residual *= mask
-        cost = to_edges @ np.einsum("ij,ij->i", residual, residual, dtype=np.float64)
+        cost = to_edges(np.einsum("ij,ij->i", residual, residual, dtype=np.float64))
         return residual, z, cdf, cost
 
     residual, z, cdf, cost = evaluate(params)
@@ -254,6 +276,9 @@ def _fit_edges(
     J[:, 2] = mask  # d model / d A0
     J[:, 3] = tau_p  # d model / d A1 (tau is 0 in the padding)
     JtJ = np.full((n_edges, 7, 7), np.nan)
+    # An edge stops once converged, whatever the others do: its fit does not depend on the
+    # edges it is batched with (other tags, other images).
+    done = np.zeros(n_edges, dtype=bool)
     for _ in range(_ITERATIONS):
         pb = params[owner].astype(np.float32)
         g = _gauss_pdf(z, cdf)
@@ -266,18 +291,19 @@ def _fit_edges(
         np.multiply(J[:, 1], z, out=J[:, 6])  # d model / d s
         JtJ_blocks = np.matmul(J, np.ascontiguousarray(J.transpose(0, 2, 1)))
         Jtr_blocks = np.matmul(J, residual[:, :, None])
-        JtJ = (to_edges @ JtJ_blocks.reshape(n_blocks, 49).astype(np.float64)).reshape(-1, 7, 7)
-        Jtr = to_edges @ Jtr_blocks.reshape(n_blocks, 7).astype(np.float64)
+        JtJ = to_edges(JtJ_blocks.reshape(n_blocks, 49)).reshape(-1, 7, 7)
+        Jtr = to_edges(Jtr_blocks.reshape(n_blocks, 7))
         diag = JtJ[:, diagonal, diagonal]
         damped = JtJ + (lam[:, None] * diag + 1e-9)[:, :, None] * eye
         try:
             step = np.linalg.solve(damped, Jtr[:, :, None])[:, :, 0]
         except np.linalg.LinAlgError:
             break
+        step[done] = 0.0
         trial = params + step
         r_t, z_t, cdf_t, cost_t = evaluate(trial)
         better = (cost_t < cost) & (trial[:, 6] > 0.05) & np.isfinite(cost_t)
-        if better.all():  # the common case: no merging
+        if (better | done).all():  # the common case: no merging (a done edge's trial is itself)
             params, residual, z, cdf, cost = trial, r_t, z_t, cdf_t, cost_t
         else:
             params = np.where(better[:, None], trial, params)
@@ -287,9 +313,10 @@ def _fit_edges(
             cdf = np.where(take, cdf_t, cdf)
             cost = np.where(better, cost_t, cost)
         lam = np.where(better, np.maximum(lam / 10.0, 1e-9), lam * 10.0)
-        # Converged: no line moves by more than the tolerance over its band (a rejected step
+        # Converged: the line moves by less than the tolerance over its band (a rejected step
         # of a converged edge is as small, so it counts too).
-        if ((np.abs(step[:, 1]) + np.abs(step[:, 0]) * extent) < _TOLERANCE_PX).all():
+        done |= (np.abs(step[:, 1]) + np.abs(step[:, 0]) * extent) < _TOLERANCE_PX
+        if done.all():
             break
     n = np.stack([np.cos(params[:, 0]), np.sin(params[:, 0])], -1)
     ok = enough & np.isfinite(params).all(1)
@@ -372,13 +399,30 @@ def refine_quads(
     list of EdgeFit
         One per tag; ``ok`` is False (and the input corners kept) where a side cannot be fitted.
     """
-    quads = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
-    if len(quads) == 0:
-        return []
+    return refine_quads_many([gray], [corners], [cells], camera, max_shift=max_shift)[0]
+
+
+def refine_quads_many(
+    grays: Sequence[npt.NDArray[np.generic]],
+    corners: Sequence[FloatArray],
+    cells: Sequence[npt.ArrayLike],
+    camera: Camera | None = None,
+    *,
+    max_shift: float = MAX_SHIFT_PX,
+) -> list[list[EdgeFit]]:
+    """:func:`refine_quads` for several images (one camera) in one fit, per image the same
+    result: every side's fit runs on its own, so it does not depend on the others, but the
+    fit's fixed cost is paid once."""
+    quads_per_image = [np.asarray(c, dtype=np.float64).reshape(-1, 4, 2) for c in corners]
+    sizes = [len(q) for q in quads_per_image]
+    if sum(sizes) == 0:
+        return [[] for _ in sizes]
     use_camera = camera if camera is not None and camera.has_distortion else None
+    quads = np.concatenate(quads_per_image)
     ideal = use_camera.undistort_points(quads) if use_camera is not None else quads
     sides = np.linalg.norm(np.roll(quads, -1, axis=1) - quads, axis=2)  # (T, 4), image px
-    cell_px = sides.min(axis=1) / np.asarray(cells, dtype=np.float64).reshape(-1)
+    cells_all = np.concatenate([np.asarray(c, dtype=np.float64).reshape(-1) for c in cells])
+    cell_px = sides.min(axis=1) / cells_all
     # Band and blur are chosen in image pixels; the fit runs in ideal ones. ``scale``: ideal
     # pixels per image pixel across each side (1 without distortion; 3 and more at the rim
     # of a fisheye image).
@@ -386,7 +430,9 @@ def refine_quads(
     edge_width = np.repeat(np.clip(0.8 * cell_px, 1.2, 3.0), 4) * scale
     p = ideal.reshape(-1, 2)
     q = np.roll(ideal, -1, axis=1).reshape(-1, 2)
-    coords, values, edge, tau = _band(gray, p, q, edge_width, 0.5 * edge_width + scale, use_camera)
+    margin = 0.5 * edge_width + scale
+    image = np.repeat(np.arange(len(sizes)), 4 * np.asarray(sizes, dtype=np.intp))
+    coords, values, edge, tau = _band(grays, image, p, q, edge_width, margin, use_camera)
     along = q - p
     normal = np.stack([along[:, 1], -along[:, 0]], -1) / np.linalg.norm(along, axis=1)[:, None]
     rho = (normal * p).sum(-1)
@@ -396,40 +442,37 @@ def refine_quads(
     rho = np.where(inward, -rho, rho)
     fit = _fit_edges(coords, values, edge, tau, normal, rho, scale)
     n_fit, rho_fit, blur, contrast, ok, line_cov = fit
-    blur = blur / scale  # image pixels
+    blur = (blur / scale).reshape(-1, 4)  # image pixels
+    contrast = contrast.reshape(-1, 4)
 
     n_fit = n_fit.reshape(-1, 4, 2)
-    rho_fit = rho_fit.reshape(-1, 4)
-    refined = _intersect(n_fit, rho_fit)
-    ok_tag: npt.NDArray[np.bool_] = np.asarray(
-        ok.reshape(-1, 4).all(axis=1) & np.isfinite(refined).all(axis=(1, 2))
-    )
+    refined = _intersect(n_fit, rho_fit.reshape(-1, 4))
     ideal_corners = np.nan_to_num(refined)
     corner_cov = _corner_covariance(n_fit, ideal_corners, line_cov.reshape(-1, 4, 2, 2))
     if use_camera is not None:
         refined = use_camera.project_ideal(ideal_corners)
         J = corners_jacobian(use_camera.project_ideal, ideal_corners)  # (T, 8, 8)
         corner_cov = J @ corner_cov @ J.transpose(0, 2, 1)
-    results = []
-    for i in range(len(quads)):
-        shift = float(np.linalg.norm(refined[i] - quads[i], axis=1).max())
-        good = bool(
-            ok_tag[i]
-            and cell_px[i] >= MIN_CELL_PX
-            and np.isfinite(refined[i]).all()
-            and shift <= max_shift
+    shift = np.linalg.norm(refined - quads, axis=2).max(axis=1)
+    good = (
+        ok.reshape(-1, 4).all(axis=1)
+        & (cell_px >= MIN_CELL_PX)
+        & np.isfinite(refined).all(axis=(1, 2))
+        & (shift <= max_shift)
+    )
+    fits = [
+        EdgeFit(
+            refined[i].copy() if good[i] else quads[i].copy(),
+            bool(good[i]),
+            blur[i].copy(),
+            contrast[i].copy(),
+            float(shift[i]) if good[i] else 0.0,
+            corner_cov[i].copy() if good[i] else None,
         )
-        results.append(
-            EdgeFit(
-                refined[i].copy() if good else quads[i].copy(),
-                good,
-                blur.reshape(-1, 4)[i].copy(),
-                contrast.reshape(-1, 4)[i].copy(),
-                shift if good else 0.0,
-                corner_cov[i].copy() if good else None,
-            )
-        )
-    return results
+        for i in range(len(quads))
+    ]
+    bounds = itertools.accumulate(sizes, initial=0)
+    return [fits[a:b] for a, b in itertools.pairwise(bounds)]
 
 
 def _corner_covariance(
