@@ -19,10 +19,15 @@ GrayImage = npt.NDArray[np.uint8]
 def load_image(path: str | Path) -> npt.NDArray[Any]:
     """Read an image file as OpenCV does (BGR, or gray, 8 or 16 bit), or raise ImageError."""
     file = Path(path)
-    if not file.exists():
-        raise ImageError(f"{file}: no such image file.")
     if not file.is_file():
+        if not file.exists():
+            raise ImageError(f"{file}: no such image file.")
         raise ImageError(f"{file}: not a file.")
+    image = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
+    if image is not None:
+        return image
+    # Read the bytes ourselves: a path OpenCV cannot open (non-ASCII on Windows), or a file
+    # that is not an image, which is then named for what it is.
     try:
         data = np.fromfile(file, dtype=np.uint8)
     except OSError as exc:

@@ -541,8 +541,8 @@ class Orientation:
 
         theta and psi lie in (-180, 180], phi in [-90, 90] degrees.
         """
-        a, b, d, f, g, h = self._p
-        angles = np.stack([np.arctan2(b, a), np.arctan2(f, d), np.arctan2(h, g)], -1)
+        # (b, f, h) against (a, d, g): theta, phi, psi in one call
+        angles = np.moveaxis(np.arctan2(self._p[1::2], self._p[0::2]), 0, -1)
         return np.rad2deg(angles) if degrees else angles
 
     def as_flight_angles(self, *, degrees: bool = False) -> FloatArray:

@@ -121,7 +121,7 @@ def _band(
     h = sizes[image, 0][step_edge][:, None]
     w = sizes[image, 1][step_edge][:, None]
     inside = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
-    flat = np.clip(y, 0, h - 1).astype(np.intp) * w + np.clip(x, 0, w - 1).astype(np.intp)
+    flat = y * w + x  # the pixel's index in its image, where inside
     if camera is not None:
         ideal = camera.undistort_points(np.stack([x[inside], y[inside]], -1))
         x = np.zeros_like(x)
@@ -138,7 +138,7 @@ def _band(
     ]
     lo = (margin / length)[step_edge][:, None]
     keep = inside & (np.abs(dist) <= width[step_edge][:, None]) & (tau >= lo) & (tau <= 1.0 - lo)
-    flat = flat[keep]
+    flat = flat[keep].astype(np.intp)
     edge = np.broadcast_to(step_edge[:, None], keep.shape)[keep]
     values = np.empty(len(edge))
     # The segments of one image are consecutive, so are their pixels.
@@ -213,37 +213,36 @@ def _fit_edges(
         """Sums over each edge's blocks of per-block rows ``x`` (n_blocks, ...), in float64."""
         return np.add.reduceat(x.astype(np.float64), first_block, axis=0)
 
-    def pad(x: FloatArray) -> Float32Array:
-        out = np.zeros((n_blocks, _BLOCK), np.float32)
-        out[row, slot] = x
+    def per_edge(x: npt.NDArray[np.generic]) -> FloatArray:
+        """Sums over each edge's pixels of per-pixel rows ``x`` (P, k); 0 for no pixels."""
+        rows = np.concatenate([x.astype(np.float64), np.zeros((1, x.shape[1]))])
+        out: FloatArray = np.add.reduceat(rows, first_pixel, axis=0)
+        out[counts == 0] = 0.0
         return out
 
     # Work about each band's mean point: better conditioned; rho is moved back at the end.
     safe_counts = np.maximum(counts, 1)
-    origin = np.stack(
-        [np.bincount(edge, coords[:, 0], n_edges), np.bincount(edge, coords[:, 1], n_edges)], -1
-    ) / safe_counts[:, None].astype(np.float64)
+    origin = per_edge(coords) / safe_counts[:, None]
     rel_x, rel_y = coords[:, 0] - origin[edge, 0], coords[:, 1] - origin[edge, 1]
     rho = rho - (normal * origin).sum(-1)
     signed = rel_x * normal[edge, 0] + rel_y * normal[edge, 1] - rho[edge]
-    n_out = np.bincount(edge, signed > 0, n_edges)
-    n_in = counts - n_out
-    enough = (n_in >= 3) & (n_out >= 3) & (counts >= _MIN_PIXELS)
     # Start the levels from the pixels clear of the blurred step, where there are some.
     clearance = (_LEVEL_CLEARANCE_PX * scale)[edge]
     far_in, far_out = signed < -clearance, signed > clearance
-    k_in, k_out = np.bincount(edge, far_in, n_edges), np.bincount(edge, far_out, n_edges)
+    n_out, k_in, k_out = per_edge(np.stack([signed > 0, far_in, far_out], -1)).T
+    n_in = counts - n_out
+    enough = (n_in >= 3) & (n_out >= 3) & (counts >= _MIN_PIXELS)
     far_in |= (signed <= 0) & (k_in < 3)[edge]
     far_out |= (signed > 0) & (k_out < 3)[edge]
-    A = np.bincount(edge, values * far_in, n_edges) / np.maximum(
-        np.bincount(edge, far_in, n_edges), 1
-    )
-    B = np.bincount(edge, values * far_out, n_edges) / np.maximum(
-        np.bincount(edge, far_out, n_edges), 1
-    )
-    B -= A
-    mask, values_p, tau_p = pad(np.ones(len(edge))), pad(values), pad(tau)
-    cx, cy = pad(rel_x), pad(rel_y)
+    sum_in, sum_out, n_far_in, n_far_out = per_edge(
+        np.stack([values * far_in, values * far_out, far_in, far_out], -1)
+    ).T
+    A = sum_in / np.maximum(n_far_in, 1)
+    B = sum_out / np.maximum(n_far_out, 1) - A
+    # The per-pixel arrays, padded to blocks (n_blocks, _BLOCK), in float32.
+    padded = np.zeros((5, n_blocks, _BLOCK), np.float32)
+    padded[:, row, slot] = np.stack([np.ones(len(edge)), values, tau, rel_x, rel_y])
+    mask, values_p, tau_p, cx, cy = padded
     extent = np.zeros(n_edges)  # the band's reach from its mean point, for the stop test
     np.maximum.at(extent, owner, (cx * cx + cy * cy).max(1))
     extent = np.sqrt(extent)
@@ -275,11 +274,35 @@ def _fit_edges(
     J = np.empty((n_blocks, 7, _BLOCK), np.float32)
     J[:, 2] = mask  # d model / d A0
     J[:, 3] = tau_p  # d model / d A1 (tau is 0 in the padding)
-    JtJ = np.full((n_edges, 7, 7), np.nan)
     # An edge stops once converged, whatever the others do: its fit does not depend on the
-    # edges it is batched with (other tags, other images).
+    # edges it is batched with (other tags, other images). Converged edges leave the arrays.
     done = np.zeros(n_edges, dtype=bool)
+    active = np.arange(n_edges)  # the edges still in the arrays
+    params_all, cost_all = params.copy(), cost.copy()
+    JtJ_all = np.full((n_edges, 7, 7), np.nan)
     for _ in range(_ITERATIONS):
+        if done.sum() * 4 >= len(done):  # a quarter or more converged: drop them
+            params_all[active], cost_all[active] = params, cost
+            keep, keep_blocks = ~done, ~done[owner]
+            active = active[keep]
+            params, cost, lam, extent, done = (
+                params[keep],
+                cost[keep],
+                lam[keep],
+                extent[keep],
+                done[keep],
+            )
+            cx, cy, values_p, tau_p, mask = (
+                a[keep_blocks] for a in (cx, cy, values_p, tau_p, mask)
+            )
+            residual, z, cdf, J = (
+                residual[keep_blocks],
+                z[keep_blocks],
+                cdf[keep_blocks],
+                J[keep_blocks],
+            )
+            owner = np.repeat(np.arange(len(active)), blocks[active])
+            first_block = np.concatenate([[0], np.cumsum(blocks[active])[:-1]])
         pb = params[owner].astype(np.float32)
         g = _gauss_pdf(z, cdf)
         g *= pb[:, 4:5] + pb[:, 5:6] * tau_p
@@ -291,8 +314,9 @@ def _fit_edges(
         np.multiply(J[:, 1], z, out=J[:, 6])  # d model / d s
         JtJ_blocks = np.matmul(J, np.ascontiguousarray(J.transpose(0, 2, 1)))
         Jtr_blocks = np.matmul(J, residual[:, :, None])
-        JtJ = to_edges(JtJ_blocks.reshape(n_blocks, 49)).reshape(-1, 7, 7)
-        Jtr = to_edges(Jtr_blocks.reshape(n_blocks, 7))
+        JtJ = to_edges(JtJ_blocks.reshape(len(owner), 49)).reshape(-1, 7, 7)
+        JtJ_all[active] = JtJ
+        Jtr = to_edges(Jtr_blocks.reshape(len(owner), 7))
         diag = JtJ[:, diagonal, diagonal]
         damped = JtJ + (lam[:, None] * diag + 1e-9)[:, :, None] * eye
         try:
@@ -318,6 +342,8 @@ def _fit_edges(
         done |= (np.abs(step[:, 1]) + np.abs(step[:, 0]) * extent) < _TOLERANCE_PX
         if done.all():
             break
+    params_all[active], cost_all[active] = params, cost
+    params, cost, JtJ = params_all, cost_all, JtJ_all
     n = np.stack([np.cos(params[:, 0]), np.sin(params[:, 0])], -1)
     ok = enough & np.isfinite(params).all(1)
     rms = np.sqrt(cost / safe_counts)

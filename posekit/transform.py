@@ -37,8 +37,15 @@ class Transform:
     @classmethod
     def from_rvec_tvec(cls, rvec: npt.ArrayLike, tvec: npt.ArrayLike) -> Transform:
         """From OpenCV's rotation vector and translation (``solvePnP``'s output)."""
-        R, _ = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))
-        return cls(np.asarray(R, dtype=np.float64), np.asarray(tvec, dtype=np.float64).reshape(3))
+        matrix, _ = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))
+        R = np.asarray(matrix, dtype=np.float64)
+        t = np.array(tvec, dtype=np.float64).reshape(3)
+        R.setflags(write=False)
+        t.setflags(write=False)
+        out = object.__new__(cls)  # both arrays are new and ours: no second copy
+        object.__setattr__(out, "R", R)
+        object.__setattr__(out, "t", t)
+        return out
 
     @classmethod
     def from_matrix(cls, matrix: npt.ArrayLike) -> Transform:
