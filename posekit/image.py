@@ -23,18 +23,19 @@ def load_image(path: str | Path) -> npt.NDArray[Any]:
         if not file.exists():
             raise ImageError(f"{file}: no such image file.")
         raise ImageError(f"{file}: not a file.")
+    if file.stat().st_size == 0:
+        raise ImageError(f"{file}: empty file, not an image.")
     image = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
     if image is not None:
         return image
-    # Read the bytes ourselves: a path OpenCV cannot open (non-ASCII on Windows), or a file
-    # that is not an image, which is then named for what it is.
+    # Read the bytes ourselves, to say why: unreadable, or not an image. A path OpenCV
+    # cannot open (non-ASCII on Windows) is decoded from them.
     try:
         data = np.fromfile(file, dtype=np.uint8)
     except OSError as exc:
         raise ImageError(f"{file}: cannot read image: {exc.strerror}.") from exc
-    if data.size == 0:
-        raise ImageError(f"{file}: empty file, not an image.")
-    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    if not str(file).isascii():
+        image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     if image is None:
         raise ImageError(f"{file}: not a readable image (corrupt, truncated or unknown format).")
     return image

@@ -174,7 +174,9 @@ def test_a_corrupt_image_among_good_ones_fails_alone(dataset: Path, tmp_path: Pa
     )
     assert done.returncode == 1
     assert "Traceback" not in done.stderr
-    warnings = [line for line in done.stderr.splitlines() if line.startswith("warning:")]
+    # libpng writes its own "libpng error: ..." to the workers' stderr, unbuffered, so a
+    # piece of it may land at the start of one of our lines: split on our prefix instead.
+    warnings = ["warning:" + w for w in done.stderr.split("warning:")[1:]]
     assert len(warnings) == 4
     for name in ("truncated.png", "text.png", "empty.jpg", "small.png"):
         assert sum(name in w for w in warnings) == 1, name
