@@ -126,6 +126,7 @@ class Camera:
         object.__setattr__(self, "height", None if self.height is None else int(self.height))
         self.K.setflags(write=False)
         self.dist.setflags(write=False)
+        object.__setattr__(self, "_distorted", bool(np.any(self.dist != 0.0)))
 
     # Constructors ---------------------------------------------------------------------------
 
@@ -230,7 +231,8 @@ class Camera:
 
     @property
     def has_distortion(self) -> bool:
-        return bool(np.any(self.dist != 0.0))
+        distorted: bool = self.__dict__["_distorted"]  # set once: K and dist are read-only
+        return distorted
 
     # Operations -----------------------------------------------------------------------------
 

@@ -182,13 +182,14 @@ def estimate_pose(detection: Detection, camera: Camera, tag_size: float) -> TagP
     obj = tag_object_points(size)
     pixels = np.asarray(detection.corners, dtype=np.float64)
     ideal = camera.undistort_points(pixels).reshape(4, 1, 2)
-    n, rvecs, tvecs, _errs = cv2.solvePnPGeneric(
+    n, rvecs, tvecs, ippe_errors = cv2.solvePnPGeneric(
         obj, ideal, camera.K, None, flags=cv2.SOLVEPNP_IPPE_SQUARE
     )
-    ranked = sorted(
-        (_rms_error(camera, r, t, obj, pixels), i)
-        for i, (r, t) in enumerate(zip(rvecs[:n], tvecs[:n], strict=True))
-    )
+    if camera.has_distortion:
+        errors = [_rms_error(camera, rvecs[i], tvecs[i], obj, pixels) for i in range(n)]
+    else:  # ideal pixels are the image's: OpenCV's RMS per coordinate, times sqrt(2) per point
+        errors = (np.ravel(ippe_errors)[:n] * math.sqrt(2.0)).tolist()
+    ranked = sorted((e, i) for i, e in enumerate(errors))
     solutions = [PoseSolution(Transform.from_rvec_tvec(rvecs[i], tvecs[i]), e) for e, i in ranked]
     best = ranked[0][1]
     rvec, tvec = _refine_lm_rvec(obj, ideal, camera.K, rvecs[best], tvecs[best])
