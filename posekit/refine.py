@@ -205,7 +205,7 @@ def _fit_edges(
     first_block = np.concatenate([[0], np.cumsum(blocks)[:-1]])
     first_pixel = np.concatenate([[0], np.cumsum(counts)[:-1]])
     within = np.arange(len(edge)) - first_pixel[edge]
-    row, slot = first_block[edge] + within // _BLOCK, within % _BLOCK
+    dest = first_block[edge] * _BLOCK + within  # each pixel's place in the padded layout
     n_blocks = max(1, int(blocks.sum()))
     owner = np.repeat(np.arange(n_edges), blocks)  # the edge of each block
 
@@ -240,12 +240,15 @@ def _fit_edges(
     A = sum_in / np.maximum(n_far_in, 1)
     B = sum_out / np.maximum(n_far_out, 1) - A
     # The per-pixel arrays, padded to blocks (n_blocks, _BLOCK), in float32.
-    padded = np.zeros((5, n_blocks, _BLOCK), np.float32)
-    padded[:, row, slot] = np.stack([np.ones(len(edge)), values, tau, rel_x, rel_y])
-    mask, values_p, tau_p, cx, cy = padded
-    extent = np.zeros(n_edges)  # the band's reach from its mean point, for the stop test
-    np.maximum.at(extent, owner, (cx * cx + cy * cy).max(1))
-    extent = np.sqrt(extent)
+    padded = np.zeros((5, n_blocks * _BLOCK), np.float32)
+    padded[0, dest] = 1.0
+    for k, x in enumerate((values, tau, rel_x, rel_y), start=1):
+        padded[k, dest] = x
+    mask, values_p, tau_p, cx, cy = padded.reshape(5, n_blocks, _BLOCK)
+    # The band's reach from its mean point, for the stop test.
+    extent = np.sqrt(
+        np.maximum.reduceat((cx * cx + cy * cy).max(1), first_block).astype(np.float64)
+    )
     zero = np.zeros(n_edges)
     # alpha, rho, A0, A1, B0, B1, s
     params = np.stack(
