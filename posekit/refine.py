@@ -118,24 +118,48 @@ def _band(
     x = np.where(flip, along_run, across)
     y = np.where(flip, across, along_run)
     sizes = np.array([g.shape[:2] for g in grays], dtype=np.intp)  # (rows, columns)
-    h = sizes[image, 0][step_edge][:, None]
-    w = sizes[image, 1][step_edge][:, None]
-    inside = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
+    if (sizes == sizes[0]).all():  # one camera: one size
+        h, w = sizes[0]
+    else:
+        h = sizes[image, 0][step_edge][:, None]
+        w = sizes[image, 1][step_edge][:, None]
+    inside: npt.NDArray[np.bool_] | bool
+    if (
+        camera is None
+        and x.min() >= 0
+        and y.min() >= 0
+        and (x <= w - 1).all()
+        and (y <= h - 1).all()
+    ):
+        inside = True  # every band well inside its image
+    else:
+        inside = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
     flat = y * w + x  # the pixel's index in its image, where inside
-    if camera is not None:
+    along = q - p
+    length = np.sqrt((along * along).sum(-1))
+    ux, uy = (along / length[:, None]).T
+    if camera is None:
+        # Linear along each run: distance and position at its centre pixel (offset 0), plus
+        # the offset times their rates along the run (along y for a horizontal segment).
+        run_x, run_y = (~horizontal).astype(np.float64), horizontal.astype(np.float64)
+        centre_x = np.where(horizontal[step_edge], a, b_line) - p[step_edge, 0]
+        centre_y = np.where(horizontal[step_edge], b_line, a) - p[step_edge, 1]
+        e_ux, e_uy, e_length = ux[step_edge], uy[step_edge], length[step_edge]
+        rate_dist = (run_x * uy - run_y * ux)[step_edge][:, None]
+        rate_tau = ((run_x * ux + run_y * uy) / length)[step_edge][:, None]
+        dist = (centre_x * e_uy - centre_y * e_ux)[:, None] + offset * rate_dist
+        tau = ((centre_x * e_ux + centre_y * e_uy) / e_length)[:, None] + offset * rate_tau
+    else:
         ideal = camera.undistort_points(np.stack([x[inside], y[inside]], -1))
         x = np.zeros_like(x)
         y = np.zeros_like(y)
         x[inside], y[inside] = ideal[:, 0], ideal[:, 1]
-    along = q - p
-    length = np.sqrt((along * along).sum(-1))
-    ux, uy = (along / length[:, None]).T
-    rel_x = x - p[step_edge, 0][:, None]
-    rel_y = y - p[step_edge, 1][:, None]
-    dist = rel_x * uy[step_edge][:, None] - rel_y * ux[step_edge][:, None]
-    tau = (rel_x * ux[step_edge][:, None] + rel_y * uy[step_edge][:, None]) / length[step_edge][
-        :, None
-    ]
+        rel_x = x - p[step_edge, 0][:, None]
+        rel_y = y - p[step_edge, 1][:, None]
+        dist = rel_x * uy[step_edge][:, None] - rel_y * ux[step_edge][:, None]
+        tau = (rel_x * ux[step_edge][:, None] + rel_y * uy[step_edge][:, None]) / length[step_edge][
+            :, None
+        ]
     lo = (margin / length)[step_edge][:, None]
     keep = inside & (np.abs(dist) <= width[step_edge][:, None]) & (tau >= lo) & (tau <= 1.0 - lo)
     flat = flat[keep].astype(np.intp)
