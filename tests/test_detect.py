@@ -299,3 +299,43 @@ def test_edge_fit_at_the_rim_of_a_fisheye_image() -> None:
     assert np.linalg.norm(before.corners - expected.corners, axis=1).max() > 1.0
     assert after.refined
     assert np.linalg.norm(after.corners - expected.corners, axis=1).max() < 0.2
+
+
+@pytest.mark.parametrize("preset", ["standard", "distorted"])
+def test_detect_many_gives_what_detect_gives_image_by_image(preset: str) -> None:
+    """Each side's fit stops on its own convergence, so batching images (as ``posekit detect``
+    does, four per task) changes no corner: the same numbers, not merely close ones."""
+    from data_synth.dataset import dataset_specs
+    from data_synth.render import render_scene
+
+    specs = dataset_specs(preset, 5, 3)
+    images = [render_scene(spec)[0] for spec in specs]
+    detector = Detector(camera=specs[0].camera_model(), tag_size=0.16)
+    batched = detector.detect_many(images)
+    one_by_one = [detector.detect(image) for image in images]
+    assert [len(b) for b in batched] == [len(o) for o in one_by_one]
+    assert sum(d.refined for ds in batched for d in ds) >= 8
+    for got, want in zip(batched, one_by_one, strict=True):
+        for a, b in zip(got, want, strict=True):
+            assert (a.id, a.refined) == (b.id, b.refined)
+            np.testing.assert_array_equal(a.corners, b.corners)
+            assert a.pose is not None and b.pose is not None
+            np.testing.assert_array_equal(a.pose.tag2cam.R, b.pose.tag2cam.R)
+
+
+def test_refine_quads_many_takes_images_of_different_sizes(one_tag: tuple) -> None:
+    """Without a camera, images in one batch may differ in size; each band reads its own."""
+    from posekit.refine import refine_quads, refine_quads_many
+
+    _camera, image, _, _ = one_tag
+    (det,) = posekit.detect(image, refine=False)
+    padded = np.pad(image, ((0, 37), (0, 53)), constant_values=int(image[0, 0]))
+    quads = [det.corners[None], det.corners[None] + [11.0, 7.0]]
+    shifted = np.zeros_like(padded)
+    shifted[7:, 11:] = padded[:-7, :-11]
+    both = refine_quads_many([image, shifted], quads, [[8], [8]])
+    alone = [refine_quads(image, quads[0], [8])[0], refine_quads(shifted, quads[1], [8])[0]]
+    for got, want in zip((both[0][0], both[1][0]), alone, strict=True):
+        assert got.ok and want.ok
+        np.testing.assert_array_equal(got.corners, want.corners)
+    np.testing.assert_allclose(both[1][0].corners - [11.0, 7.0], both[0][0].corners, atol=1e-9)
