@@ -326,7 +326,8 @@ def _worker_context() -> multiprocessing.context.BaseContext:
 
 
 #: Images per task: their tags are refined in one fit. Four images of four tags saved about
-#: 0.5 ms per image (bench/pipeline.py); more makes the fit's arrays outgrow the cache.
+#: 0.5 ms per image against one (bench/pipeline.py's images); two cost 0.6 ms more than four,
+#: six and eight no less.
 CHUNK = 4
 
 

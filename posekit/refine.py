@@ -38,10 +38,9 @@ _LEVEL_CLEARANCE_PX = 1.0
 _BLUR_START_PX = 0.8
 #: Pixels per block of the fit's padded layout (one edge per block).
 _BLOCK = 64
-#: Stop when no line moves further than this over its band (pixels). The last step taken is
-#: this small, and the one it leaves is far smaller: against a 2e-4 px stop, the corners of
-#: the bench's 800 tags moved by 3e-6 px (median), 5.5e-4 px at most, for a quarter fewer
-#: iterations.
+#: A side stops when its line moves less than this over its band (pixels). Against a 2e-4 px
+#: stop, the corners of the pipeline bench's 800 tags moved by 3e-7 px (median), 6.2e-4 px at
+#: most; at 3e-3 px a side stopping on its own is up to 3e-3 px off.
 _TOLERANCE_PX = 5e-4
 #: Smallest cell (pixels) whose sides are fitted: below it the band cannot avoid the data bits.
 MIN_CELL_PX = 3.5
