@@ -504,6 +504,9 @@ class Orientation:
     @property
     def abdfgh(self) -> FloatArray:
         """The numbers ``(a, b, d, f, g, h)``, shape ``(..., 6)`` (a new array)."""
+        if self._p.ndim == 1:
+            single: FloatArray = self._p.copy()
+            return single
         return np.ascontiguousarray(np.moveaxis(self._p, 0, -1))
 
     @property
@@ -542,7 +545,9 @@ class Orientation:
         theta and psi lie in (-180, 180], phi in [-90, 90] degrees.
         """
         # (b, f, h) against (a, d, g): theta, phi, psi in one call
-        angles = np.moveaxis(np.arctan2(self._p[1::2], self._p[0::2]), 0, -1)
+        angles = np.arctan2(self._p[1::2], self._p[0::2])
+        if angles.ndim > 1:
+            angles = np.moveaxis(angles, 0, -1)
         return np.rad2deg(angles) if degrees else angles
 
     def as_flight_angles(self, *, degrees: bool = False) -> FloatArray:

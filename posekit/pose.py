@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -77,7 +78,7 @@ class TagPose:
     orientation: Orientation
     pnp_agreement_deg: float
 
-    @property
+    @cached_property
     def cam2tag(self) -> Transform:
         return self.tag2cam.inv()
 
@@ -98,7 +99,7 @@ class TagPose:
         result: FloatArray = self.tag2cam.R[:, 1] * (self.tag_size / 2.0)
         return result
 
-    @property
+    @cached_property
     def camera_orientation(self) -> Orientation:
         """The camera's orientation in the tag frame: nose along the optical axis (+z),
         side to the camera's left (-x). Its angles are the camera's heading, elevation and roll

@@ -197,6 +197,10 @@ def flatten_record(record: dict[str, Any]) -> dict[str, Any]:
     return {c: ("" if row.get(c) is None else row[c]) for c in CSV_COLUMNS}
 
 
+#: Records are trees of dicts, lists and numbers: no cycles to check for.
+_JSON = json.JSONEncoder(separators=(",", ":"), check_circular=False)
+
+
 class RecordWriter:
     """Write records as JSON Lines or CSV (with a header) to a text stream."""
 
@@ -218,7 +222,7 @@ class RecordWriter:
             if self._csv is not None:
                 self._csv.writerow(flatten_record(record))
             else:
-                self.stream.write(json.dumps(record, separators=(",", ":")) + "\n")
+                self.stream.write(_JSON.encode(record) + "\n")
             self.count += 1
 
 
