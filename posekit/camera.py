@@ -82,6 +82,8 @@ class Camera:
     width: int | None = None
     height: int | None = None
     model: DistortionModel = "pinhole"
+    #: Whether any distortion coefficient is non-zero; set once, as K and dist are read-only.
+    _distorted: bool = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         K = check_trailing_shape(as_float_array(self.K, "K"), "K", (3, 3))
@@ -231,8 +233,7 @@ class Camera:
 
     @property
     def has_distortion(self) -> bool:
-        distorted: bool = self.__dict__["_distorted"]  # set once: K and dist are read-only
-        return distorted
+        return self._distorted
 
     # Operations -----------------------------------------------------------------------------
 

@@ -39,15 +39,6 @@ def _round(values: Any, digits: int = 9) -> Any:
     return np.round(np.asarray(values, dtype=np.float64), digits).tolist()
 
 
-def _split(values: list[float], sizes: tuple[int, ...]) -> list[list[float]]:
-    """Consecutive pieces of ``values`` of the given sizes."""
-    out, start = [], 0
-    for size in sizes:
-        out.append(values[start : start + size])
-        start += size
-    return out
-
-
 def detection_record(image: str, frame: int | None, det: Detection) -> dict[str, Any]:
     """One JSON-ready record for one detection."""
     record: dict[str, Any] = {
@@ -66,25 +57,18 @@ def detection_record(image: str, frame: int | None, det: Detection) -> dict[str,
     }
     pose = det.pose
     if pose is not None:
-        tag2cam = pose.tag2cam
         theta, phi, psi = pose.orientation.as_angles(degrees=True)
         cam = pose.camera_orientation
         c_theta, c_phi, c_psi = cam.as_angles(degrees=True)
-        # Rounded in two calls rather than nine: the same numbers, a third of the time.
-        fine = [tag2cam.R.ravel(), tag2cam.rvec, tag2cam.quat, pose.orientation.abdfgh, cam.abdfgh]
-        R, rvec, quat, abdfgh, cam_abdfgh = _split(
-            _round(np.concatenate(fine), 12), (9, 3, 4, 6, 6)
-        )
-        t, position = _split(_round(np.concatenate([tag2cam.t, pose.cam2tag.t]), 9), (3, 3))
         record["tag_size"] = pose.tag_size
         record["pose"] = {
             "tag2cam": {
-                "R": [R[0:3], R[3:6], R[6:9]],
-                "t": t,
-                "rvec": rvec,
-                "quat_xyzw": quat,
+                "R": _round(pose.tag2cam.R, 12),
+                "t": _round(pose.tag2cam.t, 9),
+                "rvec": _round(pose.tag2cam.rvec, 12),
+                "quat_xyzw": _round(pose.tag2cam.quat, 12),
             },
-            "abdfgh": abdfgh,
+            "abdfgh": _round(pose.orientation.abdfgh, 12),
             "theta_deg": float(theta),
             "phi_deg": float(phi),
             "psi_deg": float(psi),
@@ -93,8 +77,8 @@ def detection_record(image: str, frame: int | None, det: Detection) -> dict[str,
             "ambiguity": pose.ambiguity,
             "pnp_agreement_deg": pose.pnp_agreement_deg,
             "camera_in_tag": {
-                "position": position,
-                "abdfgh": cam_abdfgh,
+                "position": _round(pose.cam2tag.t, 9),
+                "abdfgh": _round(cam.abdfgh, 12),
                 "theta_deg": float(c_theta),
                 "phi_deg": float(c_phi),
                 "psi_deg": float(c_psi),

@@ -229,7 +229,7 @@ def _fit_edges(
     first_pixel = np.concatenate([[0], np.cumsum(counts)[:-1]])
     within = np.arange(len(edge)) - first_pixel[edge]
     dest = first_block[edge] * _BLOCK + within  # each pixel's place in the padded layout
-    n_blocks = max(1, int(blocks.sum()))
+    n_blocks = int(blocks.sum())
     owner = np.repeat(np.arange(n_edges), blocks)  # the edge of each block
 
     def to_edges(x: npt.NDArray[np.floating]) -> FloatArray:

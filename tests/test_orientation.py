@@ -353,3 +353,15 @@ def test_single_pose_path_gives_the_batch_kernels_numbers() -> None:
         Orientation.from_points([1.0, 2.0, 3.0], [2.0, 4.0, 6.0])
     with pytest.raises(InvalidInputError, match="finite"):
         Orientation.from_points([1.0, np.nan, 3.0], [0.0, 1.0, 0.0])
+
+
+def test_single_orientation_readers_give_the_batch_path_numbers() -> None:
+    """One orientation takes shortcuts (Python floats for the matrix, no axis moves); they
+    must give the array path's numbers exactly, not merely close ones."""
+    R = Rotation.random(500, random_state=7).as_matrix()
+    batch = Orientation.from_points(R[:, :, 0], R[:, :, 1])
+    for k in range(len(R)):
+        one = Orientation.from_points(R[k, :, 0], R[k, :, 1])
+        np.testing.assert_array_equal(one.as_matrix(), batch.as_matrix()[k])
+        np.testing.assert_array_equal(one.as_angles(degrees=True), batch.as_angles(degrees=True)[k])
+        np.testing.assert_array_equal(one.abdfgh, batch.abdfgh[k])
