@@ -9,6 +9,7 @@ stays flat over long runs. A bad image becomes a failure in the summary; the bat
 
 from __future__ import annotations
 
+import ctypes
 import glob
 import multiprocessing
 import os
@@ -136,9 +137,40 @@ class InlineExecutor(Executor):
 
 _WORKER: dict[str, Any] = {}
 
+#: glibc ``mallopt`` parameters and the values a batch worker sets (bytes).
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_TRIM_THRESHOLD = 32 << 20
+_MMAP_THRESHOLD = 16 << 20
+
+
+def _keep_freed_memory() -> bool:
+    """On glibc, keep freed memory in the heap for the next image instead of handing it back.
+
+    By default glibc returns the top of the heap to the kernel whenever more than about twice
+    the largest recent allocation is free, and serves large arrays by ``mmap``. A worker's
+    per-image arrays (the decoded image, the detector's buffers, the edge fit's arrays) then
+    come back as fresh pages that fault in one by one: about 430 page faults and 0.6 ms per
+    image in bench/pipeline.py. With these thresholds the worker keeps up to 32 MiB freed for
+    reuse; its memory stays flat. Left alone where the user tunes malloc
+    (``MALLOC_*_`` variables, ``GLIBC_TUNABLES``) and off glibc. Returns whether it was set.
+    """
+    if not sys.platform.startswith("linux") or any(
+        key.startswith("MALLOC_") or key == "GLIBC_TUNABLES" for key in os.environ
+    ):
+        return False
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return bool(
+        mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD) and mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD)
+    )
+
 
 def _init_worker(config: DetectorConfig, annotate_dir: str | None) -> None:
     cv2.setNumThreads(1)
+    _keep_freed_memory()
     _WORKER["detector"] = config.build()
     _WORKER["camera"] = config.camera
     _WORKER["layout"] = config.layout
@@ -344,7 +376,10 @@ def run_batch(
 
     ``executor`` may be any ``concurrent.futures.Executor`` whose workers were initialised
     with ``_init_worker`` (as the default process pool is); by default one worker runs
-    in-process and more run in a process pool, each building its detector once.
+    in-process and more run in a process pool, each building its detector once. On glibc a
+    worker raises malloc's trim and mmap thresholds, so that freed memory is reused rather
+    than faulted in afresh for every image (``_keep_freed_memory``); the in-process worker
+    does so in the calling process.
     """
     if every < 1:
         raise PosekitError(f"Expected --every to be at least 1, got {every}.")

@@ -377,6 +377,10 @@ class Orientation:
         """
         nose_arr = check_trailing_shape(as_float_array(nose, "nose"), "nose", (3,))
         side_arr = check_trailing_shape(as_float_array(side, "side"), "side", (3,))
+        if nose_arr.shape == side_arr.shape == (3,):
+            single = _frame_single(nose_arr, side_arr)
+            if single is not None:
+                return cls(single, _private=True)
         try:
             np.broadcast_shapes(nose_arr.shape, side_arr.shape)
         except ValueError as exc:
@@ -384,10 +388,6 @@ class Orientation:
                 f"Expected nose and side to broadcast, got shapes {nose_arr.shape} and "
                 f"{side_arr.shape}."
             ) from exc
-        if nose_arr.shape == side_arr.shape == (3,):
-            single = _frame_single(nose_arr, side_arr)
-            if single is not None:
-                return cls(single, _private=True)
         return cls(_frame_from_points(nose_arr, side_arr), _private=True)
 
     @classmethod

@@ -36,7 +36,7 @@ BODY_SCHEMA = "posekit.body/1"
 
 
 def _round(values: Any, digits: int = 9) -> Any:
-    return np.round(np.asarray(values, dtype=np.float64), digits).tolist()
+    return np.asarray(values, dtype=np.float64).round(digits).tolist()
 
 
 def detection_record(image: str, frame: int | None, det: Detection) -> dict[str, Any]:

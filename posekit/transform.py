@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -97,21 +98,21 @@ class Transform:
         trace = m00 + m11 + m22
         best = max(trace, m00, m11, m22)
         if best == trace:
-            w = 0.5 * np.sqrt(1.0 + trace)
+            w = 0.5 * math.sqrt(1.0 + trace)
             q = [(m21 - m12) / (4 * w), (m02 - m20) / (4 * w), (m10 - m01) / (4 * w), w]
         elif best == m00:
-            x = 0.5 * np.sqrt(1.0 + m00 - m11 - m22)
+            x = 0.5 * math.sqrt(1.0 + m00 - m11 - m22)
             q = [x, (m01 + m10) / (4 * x), (m02 + m20) / (4 * x), (m21 - m12) / (4 * x)]
         elif best == m11:
-            y = 0.5 * np.sqrt(1.0 - m00 + m11 - m22)
+            y = 0.5 * math.sqrt(1.0 - m00 + m11 - m22)
             q = [(m01 + m10) / (4 * y), y, (m12 + m21) / (4 * y), (m02 - m20) / (4 * y)]
         else:
-            z = 0.5 * np.sqrt(1.0 - m00 - m11 + m22)
+            z = 0.5 * math.sqrt(1.0 - m00 - m11 + m22)
             q = [(m02 + m20) / (4 * z), (m12 + m21) / (4 * z), z, (m10 - m01) / (4 * z)]
-        quat = np.array(q)
-        quat /= np.linalg.norm(quat)
-        result: FloatArray = -quat if quat[3] < 0 else quat
-        return result
+        norm = math.sqrt(sum(v * v for v in q))
+        if q[3] < 0:
+            norm = -norm
+        return np.array([v / norm for v in q])
 
     def __repr__(self) -> str:
         return f"Transform(rvec={self.rvec.round(6).tolist()}, t={self.t.round(6).tolist()})"
