@@ -5,6 +5,7 @@ futures): in-process for one worker, a process pool for several, and later any d
 engine that offers the same interface. Each worker builds its detector once. Results come back
 in input order whatever the worker count, with a bounded number of images in flight, so memory
 stays flat over long runs. A bad image becomes a failure in the summary; the batch goes on.
+On glibc a worker keeps freed memory for the next image (``_keep_freed_memory``).
 """
 
 from __future__ import annotations
