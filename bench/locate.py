@@ -25,7 +25,7 @@ from scipy.spatial.transform import Rotation
 import posekit
 from data_synth.render import render_scene
 from data_synth.spec import CameraSpec, SceneSpec, TagSpec, as_mat3, as_vec3
-from posekit import Layout, Transform, body_orientation, locate_camera
+from posekit import CameraLocation, Detection, Layout, Transform, body_orientation, locate_camera
 from posekit.orientation import angle_between
 
 CAMERA = CameraSpec(900.0, 900.0, 639.5, 359.5)
@@ -71,7 +71,7 @@ def render(
 def moved_tag(scenes: int) -> None:
     """Case 2: the same kind of boards, one tag moved 20 cm in the scene (not in the layout)."""
     rng = np.random.default_rng(4)
-    dropped, only, joint_rot, joint_pos, single_rot, single_pos = [], [], [], [], [], []
+    dropped, only, errors = [], [], []
     for s in range(scenes):
         layout = board_layout(int(rng.integers(4, 13)), rng)
         cam2world = random_camera(rng)
@@ -88,12 +88,7 @@ def moved_tag(scenes: int) -> None:
         located = locate_camera(dets, camera, layout)
         dropped.append(("tag36h11", victim) in located.dropped)
         only.append(located.dropped == (("tag36h11", victim),))
-        joint_rot.append(deg(located.cam2world.R, cam2world.R))
-        joint_pos.append(np.linalg.norm(located.cam2world.t - cam2world.t))
-        singles = [layout[(d.family, d.id)].tag2world * d.pose.cam2tag for d in dets]
-        single_rot.append(min(deg(c.R, cam2world.R) for c in singles))
-        single_pos.append(min(np.linalg.norm(c.t - cam2world.t) for c in singles))
-    jr, jp, sr, sp = (float(np.median(v)) for v in (joint_rot, joint_pos, single_rot, single_pos))
+        errors.append(scene_errors(located, dets, layout, cam2world))
     print(
         f"2. one tag of each board moved 20 cm in the scene, {len(dropped)} scenes where it is seen"
     )
@@ -101,33 +96,47 @@ def moved_tag(scenes: int) -> None:
         f"   the moved tag dropped in {np.mean(dropped):.3f} of them, and no other tag with it "
         f"in {np.mean(only):.3f} (a tag the moved one covers may go too)"
     )
-    print(f"   joint: rotation {jr:.4f} deg, position {jp * 1000:.2f} mm")
-    print(f"   best single tag: rotation {sr:.4f} deg, position {sp * 1000:.2f} mm")
-    print(f"   ratio single / joint: rotation {sr / jr:.2f}x, position {sp / jp:.2f}x")
+    print_errors(errors)
 
 
 def boards(scenes: int) -> None:
     rng = np.random.default_rng(1)
-    joint_rot, joint_pos, single_rot, single_pos, used = [], [], [], [], []
+    errors, used = [], []
     for s in range(scenes):
         layout = board_layout(int(rng.integers(4, 13)), rng)
         cam2world = random_camera(rng)
         image, camera = render(layout, cam2world, seed=s)
         dets = posekit.detect(image, camera=camera, tag_size=SIZE)
         located = locate_camera(dets, camera, layout)
-        joint_rot.append(deg(located.cam2world.R, cam2world.R))
-        joint_pos.append(np.linalg.norm(located.cam2world.t - cam2world.t))
-        singles = [layout[(d.family, d.id)].tag2world * d.pose.cam2tag for d in dets]
-        single_rot.append(min(deg(c.R, cam2world.R) for c in singles))
-        single_pos.append(min(np.linalg.norm(c.t - cam2world.t) for c in singles))
+        errors.append(scene_errors(located, dets, layout, cam2world))
         used.append(len(located.used))
-    jr, jp, sr, sp = (float(np.median(v)) for v in (joint_rot, joint_pos, single_rot, single_pos))
     print(f"1. boards of 4-12 tags, {scenes} scenes (median {np.median(used):.0f} tags used):")
+    print_errors(errors, " (target >= 3)", " (target >= 2)")
+
+
+def scene_errors(
+    located: CameraLocation, dets: list[Detection], layout: Layout, cam2world: Transform
+) -> tuple[float, float, float, float]:
+    """Rotation (deg) and position (m) errors of the joint pose and of the best single tag."""
+    singles = [layout[(d.family, d.id)].tag2world * d.pose.cam2tag for d in dets]
+    return (
+        deg(located.cam2world.R, cam2world.R),
+        float(np.linalg.norm(located.cam2world.t - cam2world.t)),
+        min(deg(c.R, cam2world.R) for c in singles),
+        min(float(np.linalg.norm(c.t - cam2world.t)) for c in singles),
+    )
+
+
+def print_errors(
+    errors: list[tuple[float, float, float, float]], rot_target: str = "", pos_target: str = ""
+) -> None:
+    """The medians of :func:`scene_errors` over the scenes, and their ratios."""
+    jr, jp, sr, sp = np.median(np.array(errors), axis=0)
     print(f"   joint: rotation {jr:.4f} deg, position {jp * 1000:.2f} mm")
     print(f"   best single tag: rotation {sr:.4f} deg, position {sp * 1000:.2f} mm")
     print(
-        f"   ratio single / joint: rotation {sr / jr:.2f}x (target >= 3), "
-        f"position {sp / jp:.2f}x (target >= 2)"
+        f"   ratio single / joint: rotation {sr / jr:.2f}x{rot_target}, "
+        f"position {sp / jp:.2f}x{pos_target}"
     )
 
 

@@ -133,29 +133,29 @@ def locate_camera(
         hypotheses += [solution.tag2cam * world2tag for solution in pose.solutions]
         source += [index] * len(pose.solutions)
 
-    def agreeing(world2cam: Transform, limit: float = inlier_rms_px) -> list[int]:
-        return [
-            i
-            for i, (_k, ideal, world, _d) in enumerate(obs)
-            if _rms(world2cam, camera, world, ideal) <= limit
-        ]
+    def residuals(world2cam: Transform) -> list[float]:
+        """Each observed tag's RMS reprojection error under ``world2cam``, pixels."""
+        return [_rms(world2cam, camera, world, ideal) for _k, ideal, world, _d in obs]
+
+    def within(rms: list[float], limit: float) -> list[int]:
+        return [i for i, e in enumerate(rms) if e <= limit]
 
     def score(world2cam: Transform) -> tuple[int, float]:
-        inliers = agreeing(world2cam)
-        total = sum(_rms(world2cam, camera, obs[i][2], obs[i][1]) for i in inliers)
-        return len(inliers), -total
+        rms = residuals(world2cam)
+        inliers = within(rms, inlier_rms_px)
+        return len(inliers), -sum(rms[i] for i in inliers)
 
     chosen_index = max(range(len(hypotheses)), key=lambda i: score(hypotheses[i]))
     best = hypotheses[chosen_index]
     # No tag within the threshold (a poor calibration, say): keep the hypothesis's own tag.
-    used = agreeing(best) or [source[chosen_index]]
+    used = within(residuals(best), inlier_rms_px) or [source[chosen_index]]
     for _ in range(3):  # refine on the agreeing tags, then re-check who agrees
         best = _refine(best, camera, [obs[i] for i in used])
         # Refined, the agreeing tags' residuals show how well this camera and these corners
         # fit: a tag far out of that spread (partly covered, say) disagrees too.
-        typical = float(np.median([_rms(best, camera, obs[i][2], obs[i][1]) for i in used]))
-        limit = min(inlier_rms_px, max(REFINED_FLOOR_PX, REFINED_FACTOR * typical))
-        again = agreeing(best, limit)
+        rms = residuals(best)
+        typical = float(np.median([rms[i] for i in used]))
+        again = within(rms, min(inlier_rms_px, max(REFINED_FLOOR_PX, REFINED_FACTOR * typical)))
         if not again or again == used:
             break
         used = again
@@ -304,20 +304,20 @@ def body_orientation(
     return Orientation.from_points(measured[1] - centre, measured[2] - centre)
 
 
+#: The body's tag pairs, as indices into (origin, nose, side): its three distances.
+_PAIRS = ((0, 1), (0, 2), (1, 2))
+
+
 def _body_shape(points: Mapping[int, npt.ArrayLike], ids: tuple[int, int, int]) -> FloatArray:
-    """Distances origin-nose, origin-side, nose-side of a declared shape."""
+    """Distances of a declared shape, in ``_PAIRS`` order: origin-nose, origin-side,
+    nose-side."""
     try:
         p = [np.asarray(points[i], dtype=np.float64).reshape(3) for i in ids]
     except (KeyError, ValueError) as exc:
         raise InvalidInputError(
             f"Expected points for tag ids {list(ids)} as [x, y, z], got {sorted(points)}."
         ) from exc
-    return np.array(
-        [np.linalg.norm(p[1] - p[0]), np.linalg.norm(p[2] - p[0]), np.linalg.norm(p[2] - p[1])]
-    )
-
-
-_PAIRS = ((0, 1), (0, 2), (1, 2))
+    return np.array([np.linalg.norm(p[b] - p[a]) for a, b in _PAIRS])
 
 
 def _fit_shape(

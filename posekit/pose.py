@@ -125,8 +125,8 @@ def _rms_error(
 ) -> float:
     """RMS distance (pixels) from the projections of ``obj`` placed by ``rvec, tvec`` to
     ``pixels`` (N, 2), in the distorted image."""
-    d = (camera.project_posed(obj, rvec, tvec) - pixels).ravel()
-    return math.sqrt(float(d @ d) * 2.0 / len(d))
+    d = camera.project_posed(obj, rvec, tvec) - pixels
+    return math.sqrt(float(np.vdot(d, d)) / len(d))
 
 
 def _refine_lm_rvec(

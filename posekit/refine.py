@@ -499,6 +499,8 @@ def refine_quads_many(
 
     n_fit = n_fit.reshape(-1, 4, 2)
     refined = _intersect(n_fit, rho_fit.reshape(-1, 4))
+    # Near-parallel sides meet nowhere; judged here, before a lens map hides the NaN.
+    finite = np.isfinite(refined).all(axis=(1, 2))
     ideal_corners = np.nan_to_num(refined)
     corner_cov = _corner_covariance(n_fit, ideal_corners, line_cov.reshape(-1, 4, 2, 2))
     if use_camera is not None:
@@ -506,12 +508,7 @@ def refine_quads_many(
         J = corners_jacobian(use_camera.project_ideal, ideal_corners)  # (T, 8, 8)
         corner_cov = J @ corner_cov @ J.transpose(0, 2, 1)
     shift = np.linalg.norm(refined - quads, axis=2).max(axis=1)
-    good = (
-        ok.reshape(-1, 4).all(axis=1)
-        & (cell_px >= MIN_CELL_PX)
-        & np.isfinite(refined).all(axis=(1, 2))
-        & (shift <= max_shift)
-    )
+    good = ok.reshape(-1, 4).all(axis=1) & (cell_px >= MIN_CELL_PX) & finite & (shift <= max_shift)
     fits = [
         EdgeFit(
             refined[i].copy() if good[i] else quads[i].copy(),
