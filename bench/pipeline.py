@@ -11,7 +11,7 @@ on the same files, best of ``--repeat`` interleaved passes:
   ``posekit.batch.detect_files``, writing JSON Lines to a file).
 
 Both run under the malloc settings a posekit batch worker makes on glibc (it keeps freed
-memory for reuse, ``posekit.batch._keep_freed_memory``): set once here before the first pass,
+memory for reuse, ``posekit.engines.local.keep_freed_memory``): set once here before the first pass,
 so the bare loop shares them; it faults in next to no fresh pages either way.
 
 Prints images/s and the ratios (targets: workers 1 / bare >= 0.85, workers 2 / workers 1 >=
@@ -34,14 +34,10 @@ import numpy as np
 
 from data_synth.presets import get_preset, make_scenes
 from data_synth.render import render_scene
-from posekit.batch import (
-    DetectorConfig,
-    _keep_freed_memory,
-    detect_files,
-    expand_inputs,
-    run_batch,
-)
+from posekit.batch import DetectorConfig, detect_files
 from posekit.camera import Camera
+from posekit.engines.local import keep_freed_memory, run_batch
+from posekit.inputs import expand_inputs
 from posekit.records import RecordWriter
 
 TAG = 0.16
@@ -102,7 +98,7 @@ def main() -> None:
     parser.add_argument("--data", type=Path, help="folder to keep the rendered images in")
     args = parser.parse_args()
     cv2.setNumThreads(1)
-    tuned = _keep_freed_memory()
+    tuned = keep_freed_memory()
     print(f"malloc set as a posekit worker sets it (glibc): {'yes' if tuned else 'no'}")
 
     with tempfile.TemporaryDirectory() as scratch:

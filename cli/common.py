@@ -9,16 +9,14 @@ from typing import Any
 
 import yaml
 
-from posekit.batch import DetectorConfig, expand_inputs, warn_stderr
+from posekit.batch import DetectorConfig, warn_stderr
 from posekit.camera import Camera
 from posekit.errors import PosekitError
-from posekit.image import load_image
 from posekit.layout import Layout
 
 CAMERA_HELP = (
-    "no camera given: pass --camera FILE (OpenCV YAML/XML/JSON, ROS camera_info YAML, or JSON "
-    '{"fx", "fy", "cx", "cy", "dist", "width", "height"}), or --fov DEGREES for an approximate '
-    "camera from the horizontal field of view"
+    "calibration file (docs/cameras.md: OpenCV YAML/XML/JSON and its calibration sample, ROS "
+    "camera_info, Kalibr, PhotonVision, ViSP, ...); FILE#NAME picks one camera of several"
 )
 
 
@@ -30,19 +28,19 @@ def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "paths", nargs="+", metavar="PATH", help="images, folders, globs or video files"
     )
-    parser.add_argument("--camera", metavar="FILE", help="camera calibration file")
+    parser.add_argument("--camera", metavar="FILE[#NAME]", help=CAMERA_HELP)
     parser.add_argument(
         "--fov",
         type=float,
         metavar="DEGREES",
-        help="approximate camera from the horizontal field of view",
+        help="instead of --camera: an approximate camera per image from its size and this "
+        "horizontal field of view. With neither, records carry corners only (pose: null)",
     )
     parser.add_argument(
         "--tag-size",
         type=float,
         metavar="METRES",
-        required=True,
-        help="side of the detection square (docs/conventions.md)",
+        help="side of the detection square (docs/conventions.md); without it (or --sizes), no pose",
     )
     parser.add_argument(
         "--sizes", metavar="FILE", help='YAML/JSON mapping of id (or "family:id") to size in metres'
@@ -104,21 +102,24 @@ def _read_sizes(path: str) -> dict[Any, float]:
     return sizes
 
 
+def _check_counts(args: argparse.Namespace) -> None:
+    if args.every < 1:
+        raise UsageError(f"--every: expected an integer >= 1, got {args.every}.")
+    if args.workers is not None and args.workers < 1:
+        raise UsageError(f"--workers: expected an integer >= 1, got {args.workers}.")
+
+
 def detector_config(args: argparse.Namespace) -> DetectorConfig:
-    if args.camera is None and args.fov is None:
-        raise UsageError(CAMERA_HELP)
-    if args.camera is not None:
-        camera = Camera.from_file(args.camera)
-    else:
-        items = expand_inputs(args.paths, recursive=args.recursive)
-        first = next((p for p, _ in items if Path(p).is_file()), None)
-        if first is None:
-            raise UsageError(f"No input images found in {', '.join(args.paths)}.")
-        height, width = load_image(first).shape[:2]
-        camera = Camera.from_fov(width, height, args.fov)
+    _check_counts(args)
+    if args.camera is not None and args.fov is not None:
+        raise UsageError("--camera and --fov: expected one of them, got both.")
+    camera = Camera.from_file(args.camera) if args.camera is not None else None
+    if args.fov is not None:
+        if not 0.0 < args.fov < 180.0:
+            raise UsageError(f"--fov: expected degrees in (0, 180), got {args.fov:g}.")
         warn_stderr(
-            f"warning: approximate camera from --fov {args.fov:g} for {width}x{height} images "
-            "(square pixels, centred, no distortion): poses are approximate"
+            f"warning: approximate camera from --fov {args.fov:g}, per image size (square "
+            "pixels, centred, no distortion): poses are approximate"
         )
     options: dict[str, Any] = {}
     if args.decimate is not None:
@@ -126,6 +127,8 @@ def detector_config(args: argparse.Namespace) -> DetectorConfig:
             raise UsageError("--decimate applies to the apriltag backend only.")
         options["decimate"] = args.decimate
     layout = Layout.from_file(args.layout) if args.layout else None
+    if layout is not None and camera is None and args.fov is None:
+        raise UsageError("--layout needs a camera: pass --camera FILE (or --fov DEGREES).")
     # A layout's tags have their sizes; a sizes file may still override them.
     sizes: dict[Any, float] = {t.key: t.size for t in layout} if layout is not None else {}
     sizes.update(_read_sizes(args.sizes) if args.sizes else {})
@@ -136,6 +139,7 @@ def detector_config(args: argparse.Namespace) -> DetectorConfig:
         families=families or ("tag36h11",),
         backend=args.backend,
         camera=camera,
+        hfov_deg=args.fov,
         tag_size=args.tag_size,
         tag_sizes=sizes or None,
         refine=not args.no_refine,

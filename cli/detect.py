@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-from posekit.batch import detect_files
+from posekit.batch import detect_files, format_for
 from posekit_cli.common import UsageError, add_detector_arguments, detector_config
 
 EXAMPLE = """example:
@@ -25,19 +25,24 @@ def add_parser(commands: Any) -> None:
     )
     add_detector_arguments(parser)
     parser.add_argument("--out", default="-", metavar="FILE", help="output file, - for stdout")
-    parser.add_argument("--format", choices=("jsonl", "csv"), default="jsonl")
+    parser.add_argument(
+        "--format",
+        choices=("jsonl", "csv"),
+        help="record format (default: by --out's suffix, .csv for CSV, else JSON Lines)",
+    )
     parser.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.layout and args.format == "csv":
+    fmt = format_for(args.out, args.format)
+    if args.layout and fmt == "csv":
         raise UsageError("--layout writes camera records, which need --format jsonl.")
     config = detector_config(args)
     summary = detect_files(
         inputs=args.paths,
         config=config,
         out=args.out,
-        fmt=args.format,
+        fmt=fmt,
         workers=args.workers,
         every=args.every,
         recursive=args.recursive,

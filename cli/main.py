@@ -6,11 +6,12 @@ Exit status: 0 all fine, 1 some inputs failed, 2 a usage or configuration error.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 
 import posekit
-from posekit.errors import PosekitError
+from posekit.errors import OutputExistsError, PosekitError
 from posekit_cli import annotate, demo, detect, eval, synth
 
 EXAMPLE = """examples:
@@ -43,12 +44,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         code: int = args.run(args)
+        sys.stdout.flush()
+    except OutputExistsError as exc:
+        message = f"{exc} Pass --force to overwrite it."
+        print(f"posekit {args.command}: error: {message}", file=sys.stderr)
+        return 2
     except PosekitError as exc:
         print(f"posekit {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"posekit {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader went away (``posekit detect ... | head``): stop quietly, as `yes | head`
+        # does. Point stdout at devnull so that Python's own flush at exit cannot fail again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141  # 128 + SIGPIPE, what a shell reports for a process ended by a closed pipe
     return code
 
 

@@ -13,7 +13,7 @@ import numpy as np
 from data_synth.presets import get_preset, make_scenes
 from data_synth.render import TagTruth, render_scene
 from data_synth.spec import SceneSpec
-from posekit.errors import PosekitError
+from posekit.errors import OutputExistsError, PosekitError
 
 __all__ = ["TruthImage", "dataset_specs", "read_truth", "write_dataset"]
 
@@ -36,7 +36,7 @@ def dataset_specs(preset: str, scenes: int, seed: int = 0) -> list[SceneSpec]:
     """
     get_preset(preset)
     if scenes < 1:
-        raise PosekitError(f"Expected --scenes to be at least 1, got {scenes}.")
+        raise PosekitError(f"Expected scenes to be at least 1, got {scenes}.")
     specs = make_scenes(preset, scenes, seed)
     shared = _camera_dict(specs[0].camera)
     return [SceneSpec.from_dict({**_spec_dict(s), "camera": shared}) for s in specs]
@@ -53,7 +53,7 @@ def write_dataset(
     folder = Path(out)
     truth_path = folder / "truth.jsonl"
     if truth_path.exists() and not force:
-        raise PosekitError(f"{truth_path}: already exists; pass --force to overwrite it.")
+        raise OutputExistsError(f"{truth_path}: already exists.")
     (folder / "images").mkdir(parents=True, exist_ok=True)
     specs[0].camera_model().to_file(folder / "camera.yaml")
     lines = []

@@ -9,7 +9,7 @@ from data_synth.dataset import write_dataset
 from data_synth.report import EvalReport, evaluate_dataset, format_report
 from posekit.batch import BatchSummary, DetectorConfig, annotate_files
 from posekit.camera import Camera
-from posekit.errors import PosekitError
+from posekit.errors import OutputExistsError
 
 __all__ = ["DemoResult", "run_demo"]
 
@@ -44,7 +44,7 @@ def run_demo(
     """Render ``scenes`` standard scenes, annotate them, evaluate them against their truth."""
     root = Path(out_dir)
     if (root / "data" / "truth.jsonl").exists() and not force:
-        raise PosekitError(f"{root}: demo output already exists; pass --force to overwrite it.")
+        raise OutputExistsError(f"{root}: demo output already exists.")
     data = root / "data"
     write_dataset(out=data, preset="standard", scenes=scenes, seed=2026, force=True)
     camera = Camera.from_file(data / "camera.yaml")

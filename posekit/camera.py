@@ -235,6 +235,10 @@ class Camera:
     def has_distortion(self) -> bool:
         return self._distorted
 
+    def key(self) -> tuple[bytes, bytes, int | None, int | None, str]:
+        """A hashable value that two cameras share exactly when they are the same camera."""
+        return (self.K.tobytes(), self.dist.tobytes(), self.width, self.height, self.model)
+
     # Operations -----------------------------------------------------------------------------
 
     def scaled(self, width: int, height: int) -> Camera:

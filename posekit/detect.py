@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -19,7 +19,7 @@ from posekit.pose import estimate_pose
 from posekit.refine import refine_quads_many
 from posekit.validation import check_positive
 
-__all__ = ["BACKENDS", "Detector", "TagSizes", "detect"]
+__all__ = ["BACKENDS", "Detector", "Found", "TagSizes", "detect"]
 
 #: Backend name -> factory(families, **options). A table, not an if-chain.
 BACKENDS: dict[str, Callable[..., Backend]] = {
@@ -29,6 +29,16 @@ BACKENDS: dict[str, Callable[..., Backend]] = {
 
 #: Tag sizes by id, or by (family, id); see ``Detector``.
 TagSizes = Mapping[Any, float]
+
+
+class Found(NamedTuple):
+    """One image after :meth:`Detector.find_markers`: what :meth:`Detector.refine_and_pose`
+    needs to finish it."""
+
+    gray: GrayImage
+    detections: list[Detection]
+    #: The camera for this image's size (None without a camera or a field of view).
+    camera: Camera | None
 
 
 class Detector:
@@ -45,7 +55,10 @@ class Detector:
     backend : {"apriltag", "aruco"}
     camera : Camera, optional
         With ``tag_size`` (or ``tag_sizes``), each detection gets a ``pose``. Images must have
-        the camera's calibrated size.
+        the camera's calibrated size when it has one.
+    hfov_deg : float, optional
+        Instead of ``camera``: an approximate camera per image from its size and this
+        horizontal field of view (:meth:`Camera.from_fov`), so images of any size are posed.
     tag_size : float, optional
         Side of the detection square in metres, for ids without an entry in ``tag_sizes``.
     tag_sizes : mapping, optional
@@ -65,6 +78,7 @@ class Detector:
         *,
         backend: str = "apriltag",
         camera: Camera | None = None,
+        hfov_deg: float | None = None,
         tag_size: float | None = None,
         tag_sizes: TagSizes | None = None,
         refine: bool = True,
@@ -82,6 +96,14 @@ class Detector:
             raise InvalidInputError(
                 f"Expected camera to be a posekit.Camera, got {type(camera).__name__}."
             )
+        if camera is not None and hfov_deg is not None:
+            raise InvalidInputError("Expected a camera or a field of view, got both.")
+        if hfov_deg is not None:
+            hfov_deg = check_positive(hfov_deg, "hfov_deg")
+            if not hfov_deg < 180.0:
+                raise InvalidInputError(f"Expected hfov_deg in (0, 180), got {hfov_deg!r}.")
+        self.hfov_deg = hfov_deg
+        self._fov_cameras: dict[tuple[int, int], Camera] = {}
         self.families = tuple(get_family(f).name for f in families)
         self._cells = {f: get_family(f).width_at_border for f in self.families}
         self.backend_name = backend
@@ -96,6 +118,16 @@ class Detector:
         except TypeError as exc:
             raise InvalidInputError(f"Unknown option for the {backend} backend: {exc}") from exc
 
+    def camera_for(self, width: int, height: int) -> Camera | None:
+        """The camera for an image of this size: the given one, or one from ``hfov_deg``."""
+        if self.hfov_deg is None:
+            return self.camera
+        camera = self._fov_cameras.get((width, height))
+        if camera is None:
+            camera = Camera.from_fov(width, height, self.hfov_deg)
+            self._fov_cameras[(width, height)] = camera
+        return camera
+
     def size_for(self, family: str, marker_id: int) -> float | None:
         """The tag size for one marker, or None when none was given."""
         for key in ((family, marker_id), marker_id):
@@ -109,32 +141,34 @@ class Detector:
         Returns detections sorted by family and id, with refined corners and, when a camera
         and a size are known, a pose.
         """
-        return self.finish([self.find(image)])[0]
+        return self.refine_and_pose([self.find_markers(image)])[0]
 
     def detect_many(self, images: Sequence[Any]) -> list[list[Detection]]:
         """:meth:`detect` for several images: the same detections, faster, since the sides of
         all their tags are fitted in one batch (``posekit.refine.refine_quads_many``).
 
         A bad image raises for the call; ``posekit detect`` keeps the others (it uses
-        :meth:`find` per image, then :meth:`finish`).
+        :meth:`find_markers` per image, then :meth:`refine_and_pose`).
         """
-        return self.finish([self.find(image) for image in images])
+        return self.refine_and_pose([self.find_markers(image) for image in images])
 
-    def find(self, image: Any) -> tuple[GrayImage, list[Detection]]:
+    def find_markers(self, image: Any) -> Found:
         """The first half of :meth:`detect`: the image in gray, checked against the camera,
         and the backend's detections (not refined, no pose)."""
         gray = to_gray(image)
-        if self.camera is not None:
-            self.camera.check_image_size(gray.shape[1], gray.shape[0])
-        return gray, self._backend.detect(gray)
+        camera = self.camera_for(gray.shape[1], gray.shape[0])
+        if camera is not None:
+            camera.check_image_size(gray.shape[1], gray.shape[0])
+        return Found(gray, self._backend.detect(gray), camera)
 
-    def finish(self, found: Sequence[tuple[GrayImage, list[Detection]]]) -> list[list[Detection]]:
-        """The second half of :meth:`detect`, for images from :meth:`find`: corners refined
-        (all images' tags in one fit), poses, and the order."""
-        batch = [list(detections) for _gray, detections in found]
+    def refine_and_pose(self, found: Sequence[Found]) -> list[list[Detection]]:
+        """The second half of :meth:`detect`, for images from :meth:`find_markers`: corners
+        refined (all images' tags in one fit), poses, and the order."""
+        batch = [list(f.detections) for f in found]
         if self.refine and any(batch):
+            # One lens for the fit: only a given camera has distortion (fov cameras have none).
             fits = refine_quads_many(
-                [gray for gray, _detections in found],
+                [f.gray for f in found],
                 [np.array([d.corners for d in ds]).reshape(-1, 4, 2) for ds in batch],
                 [[self._cells[d.family] for d in ds] for ds in batch],
                 self.camera,
@@ -148,14 +182,14 @@ class Detector:
                 ]
                 for ds, image_fits in zip(batch, fits, strict=True)
             ]
-        return [self._posed(ds) for ds in batch]
+        return [self._posed(ds, f.camera) for ds, f in zip(batch, found, strict=True)]
 
-    def _posed(self, detections: list[Detection]) -> list[Detection]:
+    def _posed(self, detections: list[Detection], camera: Camera | None) -> list[Detection]:
         out: list[Detection] = []
         for det in detections:
             size = self.size_for(det.family, det.id)
-            if self.camera is not None and size is not None:
-                det = det.with_pose(estimate_pose(det, self.camera, size))
+            if camera is not None and size is not None:
+                det = det.with_pose(estimate_pose(det, camera, size))
             out.append(det)
         out.sort(key=lambda d: (d.family, d.id, float(d.center[1]), float(d.center[0])))
         return out
@@ -195,18 +229,21 @@ def detect(
     """
     if isinstance(families, str):
         families = (families,)
-    key = (
-        tuple(families),
-        backend,
-        id(camera),
-        tag_size,
-        tuple(sorted((tag_sizes or {}).items(), key=repr)),
-        refine,
-        tuple(sorted((k, repr(v)) for k, v in options.items())),
-    )
+    try:
+        key = (
+            tuple(families),
+            backend,
+            None if camera is None or not isinstance(camera, Camera) else camera.key(),
+            repr(tag_size),
+            repr(sorted((tag_sizes or {}).items(), key=repr)),
+            refine,
+            repr(sorted(options.items())),
+        )
+    except (TypeError, AttributeError) as exc:
+        raise InvalidInputError(f"Expected detect()'s arguments as documented: {exc}.") from exc
     with _CACHE_LOCK:
         detector = _CACHE.get(key)
-        if detector is None or detector.camera is not camera:
+        if detector is None:
             detector = Detector(
                 families,
                 backend=backend,

@@ -12,6 +12,8 @@ __all__ = [
     "CameraFileError",
     "ImageError",
     "InvalidInputError",
+    "OutputError",
+    "OutputExistsError",
     "PosekitError",
 ]
 
@@ -37,3 +39,11 @@ class CameraFileError(PosekitError, ValueError):
 
 class ImageError(PosekitError, ValueError):
     """An image is missing, unreadable, corrupt, empty or of an unsupported type."""
+
+
+class OutputError(PosekitError):
+    """An output file or folder cannot be created or written; the message names it."""
+
+
+class OutputExistsError(OutputError):
+    """An output already exists and overwriting was not asked for."""

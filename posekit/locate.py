@@ -48,8 +48,8 @@ class CameraLocation:
 
     Attributes
     ----------
-    cam2world : Transform
-        ``t`` is the camera centre in the world.
+    world2cam : Transform
+        The solved pose: world coordinates to camera coordinates (see :attr:`cam2world`).
     covariance : ndarray, shape (6, 6)
         Of (rotation vector of a small world-frame rotation, radians; camera position, metres),
         from the reprojection Jacobian and the corners' covariance (see ``_covariance``).
@@ -59,11 +59,16 @@ class CameraLocation:
         Layout tags in the solve, and seen layout tags left out as disagreeing.
     """
 
-    cam2world: Transform
+    world2cam: Transform
     covariance: FloatArray
     residuals_px: dict[TagKey, float]
     used: tuple[TagKey, ...]
     dropped: tuple[TagKey, ...]
+
+    @property
+    def cam2world(self) -> Transform:
+        """The camera in the world: ``t`` is the camera centre in world coordinates."""
+        return self.world2cam.inv()
 
     @property
     def rotation_sigma_deg(self) -> FloatArray:
@@ -80,7 +85,7 @@ class CameraLocation:
     @property
     def orientation(self) -> Orientation:
         """The camera in the world: nose along its optical axis (+z), side to its left (-x)."""
-        R = self.cam2world.R
+        R = self.world2cam.R.T  # cam2world's rotation
         return Orientation.from_points(R[:, 2], -R[:, 0])
 
 
@@ -128,7 +133,10 @@ def locate_camera(
     hypotheses: list[Transform] = []
     source: list[int] = []  # which observation each hypothesis came from
     for index, (key, _ideal, _world, det) in enumerate(obs):
-        pose = estimate_pose(det, camera, layout[key].size)
+        size = layout[key].size
+        # A detection posed with the layout's size already holds both IPPE solutions.
+        pose = det.pose if det.pose is not None and det.pose.tag_size == size else None
+        pose = pose if pose is not None else estimate_pose(det, camera, size)
         world2tag = layout[key].tag2world.inv()
         hypotheses += [solution.tag2cam * world2tag for solution in pose.solutions]
         source += [index] * len(pose.solutions)
@@ -162,7 +170,7 @@ def locate_camera(
     chosen = [obs[i] for i in used]
     covariance = _covariance(best, camera, chosen)
     return CameraLocation(
-        cam2world=best.inv(),
+        world2cam=best,
         covariance=covariance,
         residuals_px={k: _rms(best, camera, w, x) for k, x, w, _d in chosen},
         used=tuple(k for k, *_ in chosen),

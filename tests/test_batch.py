@@ -14,7 +14,7 @@ import pytest
 
 from data_synth.presets import get_preset, make_scenes
 from data_synth.render import render_scene
-from posekit import batch
+from posekit.engines import local
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -23,20 +23,22 @@ ROOT = Path(__file__).resolve().parents[1]
 FAULTS = """
 import resource, sys
 from pathlib import Path
-from posekit import batch
+from posekit.engines import local
 from posekit.camera import Camera
+from posekit.inputs import Unit
+from posekit.pipeline import DetectorConfig
 folder, mode = Path(sys.argv[1]), sys.argv[2]
 if mode == "default":
-    batch._keep_freed_memory = lambda: False
-units = [batch._Unit(str(f), f.name) for f in sorted(folder.glob("*.png"))]
-config = batch.DetectorConfig(camera=Camera.from_file(folder / "camera.yaml"), tag_size=0.16)
-batch._init_worker(config, None)
-chunks = [units[i : i + batch.CHUNK] for i in range(0, len(units), batch.CHUNK)]
+    local.keep_freed_memory = lambda: False
+units = [Unit(str(f), f.name) for f in sorted(folder.glob("*.png"))]
+config = DetectorConfig(camera=Camera.from_file(folder / "camera.yaml"), tag_size=0.16)
+local.init_worker(config, None)
+chunks = [units[i : i + local.CHUNK] for i in range(0, len(units), local.CHUNK)]
 for chunk in chunks:
-    batch._process_chunk(chunk)
+    local.process_chunk(chunk)
 before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 for chunk in chunks:
-    assert all(r.error is None for r in batch._process_chunk(chunk))
+    assert all(r.error is None for r in local.process_chunk(chunk))
 print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / len(units))
 """
 
@@ -80,7 +82,7 @@ def test_a_worker_reuses_freed_memory_instead_of_faulting_in_fresh_pages(
 
 def test_the_worker_leaves_a_tuned_malloc_alone(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("MALLOC_ARENA_MAX", "2")
-    assert batch._keep_freed_memory() is False
+    assert local.keep_freed_memory() is False
     monkeypatch.delenv("MALLOC_ARENA_MAX")
     monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.trim_threshold=1048576")
-    assert batch._keep_freed_memory() is False
+    assert local.keep_freed_memory() is False

@@ -189,7 +189,7 @@ def test_a_corrupt_image_among_good_ones_fails_alone(dataset: Path, tmp_path: Pa
 @pytest.mark.parametrize(
     ("extra", "expected"),
     [
-        ((), "--camera FILE"),
+        (("--camera", "camera.yaml", "--fov", "70"), "got both"),
         (("--camera", "missing.yaml"), "missing.yaml"),
         (("--camera", "bad.yaml"), "bad.yaml"),
         (("--camera", "camera.yaml", "--sizes", "sizes.yaml"), "sizes.yaml"),
@@ -206,8 +206,19 @@ def test_configuration_errors_exit_2_with_one_line(
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in done.stderr, done.stderr
     assert expected in lines[0]
-    if not extra:
-        assert "--fov DEGREES" in lines[0]
+
+
+def test_without_a_camera_records_carry_corners_and_no_pose(dataset: Path) -> None:
+    image = sorted((dataset / "images").iterdir())[0]
+    done = run("detect", image, "--tag-size", "0.16")
+    assert done.returncode == 0, done.stderr
+    found = records(done.stdout)
+    truth = read_truth(dataset)[0]
+    assert len(found) == len(truth.tags) > 0
+    assert all(r["pose"] is None and r["tag_size"] is None for r in found)
+    for record in found:
+        tag = next(t for t in truth.tags if t.id == record["id"])
+        assert np.abs(np.array(record["corners"]) - tag.corners).max() < 0.5
 
 
 def test_no_inputs_exit_2(dataset: Path, tmp_path: Path) -> None:
@@ -224,12 +235,27 @@ def test_no_inputs_exit_2(dataset: Path, tmp_path: Path) -> None:
     assert missing.returncode == 1 and "nothing.png: no such image file" in missing.stderr
 
 
-def test_fov_camera_warns_that_poses_are_approximate(dataset: Path) -> None:
+def test_fov_camera_warns_and_fits_each_image_size(dataset: Path, tmp_path: Path) -> None:
+    """--fov used to take the size of the first file: a corrupt first file stopped the run and
+    images of another size failed. Now each image gets a camera for its own size."""
     image = sorted((dataset / "images").iterdir())[0]
-    done = run("detect", image, "--fov", "70", "--tag-size", "0.16")
-    assert done.returncode == 0, done.stderr
-    assert "approximate" in done.stderr and "1280x720" in done.stderr
-    assert all(r["pose"] is not None for r in records(done.stdout))
+    half = tmp_path / "b_half.png"
+    cv2.imwrite(str(half), cv2.resize(cv2.imread(str(image)), (640, 360), cv2.INTER_AREA))
+    (tmp_path / "a_corrupt.png").write_text("not an image")
+    shutil.copy(image, tmp_path / "c_full.png")
+    done = run("detect", tmp_path, "--fov", "70", "--tag-size", "0.16", "--workers", "1")
+    assert done.returncode == 1, done.stderr
+    assert "approximate" in done.stderr and "a_corrupt.png" in done.stderr
+    found = records(done.stdout)
+    by_image = {Path(r["image"]).name: r for r in found}
+    assert set(by_image) == {"b_half.png", "c_full.png"}
+    assert all(r["pose"] is not None for r in found)
+    # The same tags at half the pixels, under the same field of view: the same distances.
+    full = [r for r in found if r["image"].endswith("c_full.png")]
+    small = [r for r in found if r["image"].endswith("b_half.png")]
+    for a in full:
+        b = next(r for r in small if r["id"] == a["id"])
+        assert abs(a["pose"]["distance"] - b["pose"]["distance"]) < 0.03 * a["pose"]["distance"]
 
 
 def test_sizes_file_sets_size_per_id(dataset: Path, tmp_path: Path) -> None:
