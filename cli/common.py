@@ -3,16 +3,15 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from posekit.batch import DetectorConfig, warn_stderr
 from posekit.camera import Camera
-from posekit.errors import PosekitError
+from posekit.camera_files import load_tree
+from posekit.errors import InvalidInputError, PosekitError
 from posekit.layout import Layout
+from posekit.validation import check_positive
 
 CAMERA_HELP = (
     "calibration file (docs/cameras.md: OpenCV YAML/XML/JSON and its calibration sample, ROS "
@@ -74,28 +73,20 @@ def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _read_sizes(path: str) -> dict[Any, float]:
     file = Path(path)
-    if not file.is_file():
-        raise UsageError(f"{file}: no such sizes file.")
-    try:
-        data = (
-            yaml.safe_load(file.read_text())
-            if file.suffix != ".json"
-            else json.loads(file.read_text())
-        )
-    except (yaml.YAMLError, json.JSONDecodeError) as exc:
-        raise UsageError(f"{file}: not valid YAML/JSON ({exc}).") from exc
+    data = load_tree(file, "sizes", UsageError)
     if not isinstance(data, dict):
         raise UsageError(f"{file}: expected a mapping of id to size, got {type(data).__name__}.")
     sizes: dict[Any, float] = {}
     for key, value in data.items():
         text = str(key)
         try:
+            size = check_positive(value, f"size of {key!r}")
             if ":" in text:
                 family, marker = text.split(":", 1)
-                sizes[(family, int(marker))] = float(value)
+                sizes[(family, int(marker))] = size
             else:
-                sizes[int(text)] = float(value)
-        except ValueError as exc:
+                sizes[int(text)] = size
+        except (ValueError, InvalidInputError) as exc:
             raise UsageError(
                 f"{file}: key {key!r}: expected an id or family:id with a size, got {value!r}."
             ) from exc

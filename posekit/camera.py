@@ -6,9 +6,8 @@ camera frame is x right, y down, z forward (``docs/conventions.md``).
 
 from __future__ import annotations
 
-import json
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -16,7 +15,6 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 import numpy.typing as npt
-import yaml
 
 from posekit.errors import CameraFileError, InvalidInputError
 from posekit.validation import FloatArray, as_float_array, check_trailing_shape
@@ -26,32 +24,6 @@ __all__ = ["Camera", "DistortionModel", "corners_jacobian", "point_jacobian"]
 DistortionModel = Literal["pinhole", "fisheye"]
 
 _PINHOLE_SIZES = (0, 4, 5, 8, 12, 14)
-
-#: File keys, in the order tried, for each quantity.
-_K_KEYS = ("camera_matrix", "cameraMatrix", "K", "intrinsic_matrix", "mtx")
-_DIST_KEYS = (
-    "distortion_coefficients",
-    "dist_coeffs",
-    "distCoeffs",
-    "distortion_coeffs",
-    "dist",
-    "D",
-)
-_WIDTH_KEYS = ("image_width", "width", "imageWidth")
-_HEIGHT_KEYS = ("image_height", "height", "imageHeight")
-_MODEL_KEYS = ("distortion_model", "model")
-
-#: Distortion model names (ROS, OpenCV scripts, Kalibr) -> posekit's two models.
-_MODEL_NAMES: dict[str, DistortionModel] = {
-    "plumb_bob": "pinhole",
-    "rational_polynomial": "pinhole",
-    "radtan": "pinhole",
-    "pinhole": "pinhole",
-    "opencv": "pinhole",
-    "equidistant": "fisheye",
-    "fisheye": "fisheye",
-    "kannala_brandt": "fisheye",
-}
 
 
 @dataclass(frozen=True, eq=False)
@@ -165,46 +137,27 @@ class Camera:
 
     @classmethod
     def from_file(cls, path: str | Path) -> Camera:
-        """Read a calibration file.
+        """Read a calibration file as the tool that wrote it writes it (``docs/cameras.md``).
 
-        Formats: OpenCV ``FileStorage`` YAML, XML and JSON (keys ``camera_matrix`` /
-        ``distortion_coefficients``, or ``cameraMatrix`` / ``dist_coeffs`` and similar
-        spellings, with ``image_width`` / ``image_height``); ROS ``camera_info`` YAML
-        (``camera_matrix.data``, ``distortion_coefficients.data``, ``distortion_model``
-        plumb_bob, rational_polynomial or equidistant); plain JSON ``{"fx", "fy", "cx", "cy",
-        "dist", "width", "height"}`` (optionally ``"model": "fisheye"``).
+        OpenCV ``FileStorage`` YAML/XML/JSON (the calibration sample's ``out_camera_data`` in
+        every version, the tutorials' ``calibration_matrix.yaml``), ROS ``camera_info`` (files,
+        ``rostopic echo`` and ``ros2 topic echo`` dumps), Kalibr camchains, PhotonVision
+        calibration JSON, ViSP XML and JSON, and posekit's JSON (:meth:`as_dict`).
+        ``path#NAME`` picks one camera of a file that holds several (``chain.yaml#cam1``).
+        A distortion posekit does not read is refused, never dropped.
 
         Raises
         ------
         CameraFileError
             Naming the file, the key and what was expected.
         """
-        file = Path(path)
-        if not file.is_file():
-            raise CameraFileError(f"{file}: no such camera file.")
+        from posekit.camera_files import read_camera
+
+        K, dist, width, height, model = read_camera(path)
         try:
-            text = file.read_text(encoding="utf-8", errors="replace")
-        except OSError as exc:
-            raise CameraFileError(f"{file}: cannot read camera file: {exc.strerror}.") from exc
-        if text.lstrip().startswith("%YAML") or file.suffix.lower() == ".xml":
-            data = _read_filestorage(file)
-        elif file.suffix.lower() == ".json":
-            try:
-                data = json.loads(text)
-            except json.JSONDecodeError as exc:
-                raise CameraFileError(
-                    f"{file}: not valid JSON (line {exc.lineno}: {exc.msg})."
-                ) from exc
-        else:
-            try:
-                data = yaml.safe_load(text)
-            except yaml.YAMLError as exc:
-                raise CameraFileError(f"{file}: not valid YAML ({exc}).") from exc
-        if not isinstance(data, Mapping):
-            raise CameraFileError(
-                f"{file}: expected a mapping of calibration keys, got {type(data).__name__}."
-            )
-        return _camera_from_mapping(data, file)
+            return cls(np.asarray(K, dtype=np.float64), np.asarray(dist), width, height, model)  # type: ignore[arg-type]
+        except InvalidInputError as exc:
+            raise CameraFileError(f"{str(path).split('#')[0]}: {exc}") from exc
 
     # Properties -----------------------------------------------------------------------------
 
@@ -350,155 +303,6 @@ class Camera:
             f"Camera(fx={self.fx:.3f}, fy={self.fy:.3f}, cx={self.cx:.3f}, cy={self.cy:.3f}, "
             f"{self.model}, {self.dist.size} coefficients, {size})"
         )
-
-
-def _read_filestorage(file: Path) -> dict[str, Any]:
-    """Read the top-level nodes of an OpenCV FileStorage file into plain Python values."""
-    try:
-        fs = cv2.FileStorage(str(file), cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_FORMAT_AUTO)
-    except cv2.error as exc:
-        raise CameraFileError(f"{file}: not a readable OpenCV FileStorage file ({exc}).") from exc
-    try:
-        if not fs.isOpened():
-            raise CameraFileError(f"{file}: not a readable OpenCV FileStorage file.")
-        root = fs.root()
-        data: dict[str, Any] = {}
-        for key in root.keys():  # noqa: SIM118 (a FileNode is not iterable)
-            node = root.getNode(key)
-            try:
-                if node.isMap():
-                    data[key] = node.mat()
-                elif node.isSeq():
-                    data[key] = [node.at(i).real() for i in range(node.size())]
-                elif node.isString():
-                    data[key] = node.string()
-                elif node.isInt() or node.isReal():
-                    data[key] = node.real()
-                else:
-                    data[key] = None
-            except cv2.error as exc:
-                raise CameraFileError(
-                    f"{file}: key '{key}': expected an OpenCV matrix of numbers, got a node "
-                    f"OpenCV cannot read ({str(exc).strip().splitlines()[-1]})."
-                ) from exc
-        return data
-    finally:
-        fs.release()
-
-
-def _first_key(data: Mapping[str, Any], keys: tuple[str, ...]) -> tuple[str, Any] | None:
-    for key in keys:
-        if key in data:
-            return key, data[key]
-    return None
-
-
-def _matrix_value(value: Any, file: Path, key: str) -> FloatArray:
-    """An array from a plain list, an OpenCV-JSON/ROS ``{rows, cols, data}`` map or an array."""
-    if isinstance(value, Mapping):
-        if "data" not in value:
-            raise CameraFileError(f"{file}: key '{key}': expected a 'data' list, got none.")
-        rows, cols = value.get("rows"), value.get("cols")
-        raw = value["data"]
-    else:
-        rows = cols = None
-        raw = value
-    try:
-        array = np.asarray(raw, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise CameraFileError(f"{file}: key '{key}': expected numbers, got {raw!r}.") from exc
-    if rows is not None and cols is not None:
-        try:
-            array = array.reshape(int(rows), int(cols))
-        except (TypeError, ValueError) as exc:
-            raise CameraFileError(
-                f"{file}: key '{key}': expected rows x cols = {rows} x {cols} numbers, "
-                f"got {array.size}."
-            ) from exc
-    if not np.isfinite(array).all():
-        raise CameraFileError(f"{file}: key '{key}': expected finite numbers, got NaN or inf.")
-    return array
-
-
-def _camera_from_mapping(data: Mapping[str, Any], file: Path) -> Camera:
-    model_entry = _first_key(data, _MODEL_KEYS)
-    model: DistortionModel = "pinhole"
-    if model_entry is not None and model_entry[1] not in (None, ""):
-        name = str(model_entry[1]).lower()
-        if name not in _MODEL_NAMES:
-            raise CameraFileError(
-                f"{file}: key '{model_entry[0]}': expected one of "
-                f"{', '.join(sorted(_MODEL_NAMES))}, got {model_entry[1]!r}."
-            )
-        model = _MODEL_NAMES[name]
-
-    if "fx" in data:
-        missing = [k for k in ("fx", "fy", "cx", "cy") if k not in data]
-        if missing:
-            raise CameraFileError(f"{file}: key '{missing[0]}': expected a number, got none.")
-        values = {}
-        for key in ("fx", "fy", "cx", "cy"):
-            try:
-                values[key] = float(data[key])
-            except (TypeError, ValueError) as exc:
-                raise CameraFileError(
-                    f"{file}: key '{key}': expected a number, got {data[key]!r}."
-                ) from exc
-        K = np.array(
-            [
-                [values["fx"], float(data.get("skew", 0.0)), values["cx"]],
-                [0.0, values["fy"], values["cy"]],
-                [0.0, 0.0, 1.0],
-            ]
-        )
-    else:
-        entry = _first_key(data, _K_KEYS)
-        if entry is None:
-            raise CameraFileError(
-                f"{file}: key 'camera_matrix': expected a 3x3 camera matrix (or fx, fy, cx, cy), "
-                f"got none; keys found: {', '.join(map(str, data)) or 'none'}."
-            )
-        K = _matrix_value(entry[1], file, entry[0])
-        if K.size == 9:
-            K = K.reshape(3, 3)
-        if K.shape != (3, 3):
-            raise CameraFileError(
-                f"{file}: key '{entry[0]}': expected a 3x3 matrix, got shape {K.shape}."
-            )
-
-    dist_entry = _first_key(data, _DIST_KEYS)
-    dist = np.zeros(0)
-    if dist_entry is not None and dist_entry[1] is not None:
-        dist = _matrix_value(dist_entry[1], file, dist_entry[0]).reshape(-1)
-        allowed = (4,) if model == "fisheye" else _PINHOLE_SIZES
-        if dist.size not in allowed:
-            wanted = "4" if model == "fisheye" else "0, 4, 5, 8, 12 or 14"
-            raise CameraFileError(
-                f"{file}: key '{dist_entry[0]}': expected {wanted} coefficients for the "
-                f"{model} model, got {dist.size}."
-            )
-
-    size: list[int | None] = []
-    for keys in (_WIDTH_KEYS, _HEIGHT_KEYS):
-        entry = _first_key(data, keys)
-        if entry is None or entry[1] is None:
-            size.append(None)
-            continue
-        try:
-            number = float(entry[1])
-        except (TypeError, ValueError) as exc:
-            raise CameraFileError(
-                f"{file}: key '{entry[0]}': expected a positive integer, got {entry[1]!r}."
-            ) from exc
-        if number != int(number) or number <= 0:
-            raise CameraFileError(
-                f"{file}: key '{entry[0]}': expected a positive integer, got {entry[1]!r}."
-            )
-        size.append(int(number))
-    try:
-        return Camera(K, dist, size[0], size[1], model)
-    except InvalidInputError as exc:
-        raise CameraFileError(f"{file}: {exc}") from exc
 
 
 def point_jacobian(f: Callable[[FloatArray], FloatArray], points: npt.ArrayLike) -> FloatArray:

@@ -25,8 +25,16 @@ def load_image(path: str | Path) -> npt.NDArray[Any]:
         raise ImageError(f"{file}: not a file.")
     if file.stat().st_size == 0:
         raise ImageError(f"{file}: empty file, not an image.")
-    image = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
+    try:
+        image = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
+    except cv2.error as exc:  # a header declaring more pixels than OpenCV decodes, say
+        raise ImageError(f"{file}: not a readable image ({_cv2_reason(exc)}).") from exc
     if image is not None:
+        if _truncated_jpeg(file):
+            raise ImageError(
+                f"{file}: truncated JPEG (no end-of-image marker after the image data); "
+                "libjpeg decoded only part of it."
+            )
         return image
     # Read the bytes ourselves, to say why: unreadable, or not an image. A path OpenCV
     # cannot open (non-ASCII on Windows) is decoded from them.
@@ -35,10 +43,44 @@ def load_image(path: str | Path) -> npt.NDArray[Any]:
     except OSError as exc:
         raise ImageError(f"{file}: cannot read image: {exc.strerror}.") from exc
     if not str(file).isascii():
-        image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+        try:
+            image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+        except cv2.error as exc:
+            raise ImageError(f"{file}: not a readable image ({_cv2_reason(exc)}).") from exc
     if image is None:
         raise ImageError(f"{file}: not a readable image (corrupt, truncated or unknown format).")
     return image
+
+
+_JPEG_START, _JPEG_END, _JPEG_SCAN = b"\xff\xd8", b"\xff\xd9", b"\xff\xda"
+
+
+def _truncated_jpeg(file: Path) -> bool:
+    """Whether a file is a JPEG whose image data has no end-of-image marker after it.
+
+    libjpeg decodes a truncated file as far as it goes, pads the rest and only warns. The
+    marker ends every complete JPEG; some cameras append data after it, so the test is for a
+    marker after the last start-of-scan, not at the very end. Costs one short read for a
+    whole file.
+    """
+    with file.open("rb") as stream:
+        if stream.read(2) != _JPEG_START:
+            return False
+        stream.seek(-2, 2)
+        if stream.read(2) == _JPEG_END:
+            return False
+        stream.seek(0)
+        data = stream.read()
+    return data.rfind(_JPEG_END) < data.rfind(_JPEG_SCAN)
+
+
+def _cv2_reason(exc: cv2.error) -> str:
+    """What OpenCV's error says, in a few words."""
+    text = str(exc)
+    if "CV_IO_MAX_IMAGE_PIXELS" in text:
+        return "its header declares more pixels than OpenCV decodes, CV_IO_MAX_IMAGE_PIXELS"
+    lines = text.strip().splitlines()
+    return f"OpenCV: {lines[-1].strip()}" if lines else "OpenCV refused it"
 
 
 def to_gray(image: Any, name: str = "image") -> GrayImage:

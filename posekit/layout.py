@@ -8,7 +8,6 @@ quaternion, or as a,b,d,f,g,h.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -16,7 +15,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-import yaml
 
 from posekit.errors import InvalidInputError, PosekitError
 from posekit.families import get_family, opencv_dictionary
@@ -96,17 +94,16 @@ class Layout:
     @classmethod
     def from_file(cls, path: str | Path) -> Layout:
         """Read a layout from YAML (``.yaml``/``.yml``) or JSON (``.json``)."""
+        from posekit.camera_files import load_tree
+
         file = Path(path)
-        if not file.is_file():
-            raise LayoutError(f"{file}: no such layout file.")
-        text = file.read_text(encoding="utf-8")
+        data = load_tree(file, "layout", LayoutError)
         try:
-            data = json.loads(text) if file.suffix.lower() == ".json" else yaml.safe_load(text)
-        except (json.JSONDecodeError, yaml.YAMLError) as exc:
-            raise LayoutError(
-                f"{file}: not valid {file.suffix.lstrip('.').upper()}: {exc}"
-            ) from exc
-        return cls.from_dict(data, source=str(file))
+            return cls.from_dict(data, source=str(file))
+        except LayoutError:
+            raise
+        except (TypeError, ValueError, KeyError, AttributeError, OverflowError) as exc:
+            raise LayoutError(f"{file}: not a layout posekit reads ({exc}).") from exc
 
     @classmethod
     def from_dict(cls, data: Any, *, source: str = "<layout>") -> Layout:

@@ -488,3 +488,84 @@ def test_layout_bodies_add_one_body_record_per_image(tmp_path: Path) -> None:
     assert record["body"] == "arm" and record["shape_fitted"] is True
     error = np.degrees(posekit.angle_between(np.array(record["R"]), body2cam.R))
     assert error < 0.1
+
+
+def test_output_mistakes_are_one_line_and_leave_nothing_behind(
+    dataset: Path, tmp_path: Path
+) -> None:
+    """An output under a file, and a usage error after --out, used to give a traceback or an
+    empty output file that blocked the rerun."""
+    blocker = tmp_path / "afile"
+    blocker.write_text("x")
+    camera = ("--camera", dataset / "camera.yaml", "--tag-size", "0.16")
+    under = run("detect", dataset / "images", *camera, "--out", blocker / "sub" / "o.jsonl")
+    assert under.returncode == 2 and "Traceback" not in under.stderr
+    assert len(under.stderr.strip().splitlines()) == 1 and "sub/o.jsonl" in under.stderr
+    out = tmp_path / "poses.jsonl"
+    for extra in (("--every", "0"), ("--workers", "0"), ("--family", "nope")):
+        bad = run("detect", dataset / "images", *camera, "--out", out, *extra)
+        assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+        assert not out.exists(), extra
+    exists = run("detect", dataset / "images", *camera, "--out", blocker)
+    assert exists.returncode == 2 and "--force" in exists.stderr
+
+
+def test_the_output_suffix_chooses_the_format(dataset: Path, tmp_path: Path) -> None:
+    """--out poses.csv used to write JSON Lines silently."""
+    camera = ("--camera", dataset / "camera.yaml", "--tag-size", "0.16")
+    out = tmp_path / "poses.csv"
+    done = run("detect", dataset / "images", *camera, "--out", out)
+    assert done.returncode == 0, done.stderr
+    rows = list(csv.DictReader(out.open()))
+    assert rows and list(rows[0]) == CSV_COLUMNS
+    clash = run(
+        "detect", dataset / "images", *camera, "--out", tmp_path / "p.csv", "--format", "jsonl"
+    )
+    assert clash.returncode == 2 and "p.csv" in clash.stderr
+
+
+def test_a_closed_pipe_ends_quietly(dataset: Path) -> None:
+    """`posekit detect ... | head -1` used to end in a BrokenPipeError traceback."""
+    command = [sys.executable, "-m", "posekit_cli", "detect", str(dataset / "images")]
+    command += ["--camera", str(dataset / "camera.yaml"), "--tag-size", "0.16", "--workers", "1"]
+    producer = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert producer.stdout is not None and producer.stderr is not None
+    first = producer.stdout.readline()
+    producer.stdout.close()  # what head does after its line
+    stderr = producer.stderr.read().decode()
+    assert producer.wait(timeout=120) == 141
+    assert json.loads(first)["schema"] == SCHEMA
+    assert "Traceback" not in stderr and "BrokenPipe" not in stderr, stderr
+
+
+def test_bad_images_fail_by_name_and_the_rest_are_written(dataset: Path, tmp_path: Path) -> None:
+    """A truncated JPEG used to give 0 tags and exit 0; a PNG declaring 100000 x 100000 pixels
+    let a cv2.error out of load_image; a 1x1 image at any decimation crashed the C library."""
+    import struct
+    import zlib
+
+    folder = tmp_path / "bad"
+    folder.mkdir()
+    good = sorted((dataset / "images").iterdir())[:2]
+    for image in good:
+        shutil.copy(image, folder / image.name)
+    _, jpeg = cv2.imencode(".jpg", cv2.imread(str(good[0])))
+    (folder / "truncated.jpg").write_bytes(jpeg.tobytes()[: jpeg.size // 2])
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        crc = struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+        return struct.pack(">I", len(data)) + kind + data + crc
+
+    header = struct.pack(">IIBBBBB", 100000, 100000, 8, 0, 0, 0, 0)
+    huge = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(b"\0" * 64))
+    (folder / "huge.png").write_bytes(huge + chunk(b"IEND", b""))
+    cv2.imwrite(str(folder / "tiny.png"), np.zeros((1, 1), np.uint8))
+    out = tmp_path / "poses.jsonl"
+    done = run("detect", folder, "--tag-size", "0.16", "--decimate", "400", "--out", out)
+    assert done.returncode == 1 and "Traceback" not in done.stderr, done.stderr
+    warnings = ["warning:" + w for w in done.stderr.split("warning:")[1:]]
+    assert len(warnings) == 2
+    assert any("truncated.jpg" in w and "truncated JPEG" in w for w in warnings)
+    assert any("huge.png" in w and "more pixels than OpenCV decodes" in w for w in warnings)
+    assert {Path(r["image"]).name for r in records(out.read_text())} == {p.name for p in good}
+    assert "5 images" in done.stderr

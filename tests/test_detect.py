@@ -3,6 +3,8 @@ solutions, the a,b,d,f,g,h agreement with solvePnP, input handling and thread sa
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import threading
 from pathlib import Path
 
@@ -339,3 +341,51 @@ def test_refine_quads_many_takes_images_of_different_sizes(one_tag: tuple) -> No
         assert got.ok and want.ok
         np.testing.assert_array_equal(got.corners, want.corners)
     np.testing.assert_allclose(both[1][0].corners - [11.0, 7.0], both[0][0].corners, atol=1e-9)
+
+
+def test_a_tag_size_in_a_list_is_an_input_error_not_a_type_error() -> None:
+    """detect(tag_size=[0.16]) used to raise TypeError: unhashable type (the cache key)."""
+    with pytest.raises(posekit.InvalidInputError, match="tag_size"):
+        posekit.detect(np.zeros((48, 64), np.uint8), tag_size=[0.16])  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"threads": 0},
+        {"threads": -1},
+        {"decimate": float("inf")},
+        {"decimate": 0.5},
+        {"max_hamming": 4},
+    ],
+)
+def test_apriltag_options_that_crash_the_c_library_are_refused(options: dict) -> None:
+    """threads=0 raised SIGFPE in the C library and threads=-1 SIGSEGV; decimate=inf crashed."""
+    with pytest.raises(posekit.InvalidInputError, match=next(iter(options))):
+        posekit.Detector(**options)
+
+
+def test_images_too_small_for_their_decimation_are_searched_not_crashed() -> None:
+    """The C library segfaults below 3 rows after decimation and on 1-2 columns at a
+    fractional factor; run in a child process so that a crash fails this test only."""
+    code = (
+        "import numpy as np, posekit\n"
+        "for shape in [(1, 1), (2, 64), (4, 64), (8, 64), (64, 1), (64, 2), (720, 1280)]:\n"
+        "    for decimate in (1.0, 1.5, 2.0, 4.0, 400.0):\n"
+        "        d = posekit.Detector(decimate=decimate)\n"
+        "        assert d.detect(np.zeros(shape, np.uint8)) == []\n"
+        "print('ok')\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.strip() == "ok", (done.returncode, done.stderr)
+
+
+def test_a_tag_in_an_image_too_small_to_decimate_is_still_found(one_tag: tuple) -> None:
+    _camera, image, truth, _spec = one_tag
+    corners = truth.corners
+    x0, y0 = np.floor(corners.min(axis=0)).astype(int) - 6
+    x1, y1 = np.ceil(corners.max(axis=0)).astype(int) + 6
+    crop = np.ascontiguousarray(image[y0:y1, x0:x1])
+    found = posekit.Detector(decimate=2 * min(crop.shape[:2]) / 7).detect(crop)
+    assert [d.id for d in found] == [truth.id]
+    np.testing.assert_allclose(found[0].corners, corners - [x0, y0], atol=0.5)

@@ -9,6 +9,7 @@ Conventions converted here, once (``docs/conventions.md``):
 
 from __future__ import annotations
 
+import math
 import threading
 from collections.abc import Sequence
 from typing import Any
@@ -27,6 +28,22 @@ APRILTAG_PIXEL_OFFSET = 0.5
 
 #: The library's corner order lb, rb, rt, lt -> posekit's tl, tr, br, bl.
 _TO_POSEKIT_ORDER = [3, 2, 1, 0]
+
+#: Pixels an image (after decimation) needs on each side before the library is called. The C
+#: library crashes below 3 rows after decimation (SIGSEGV) and on 1-2 columns at fractional
+#: factors (SIGFPE); no tag fits in fewer than 8 pixels (a tag16h5 square of 1-pixel cells
+#: with its white border).
+MIN_SIDE_PX = 8
+#: The largest Hamming distance the library corrects (its decode table grows with it).
+MAX_HAMMING = 3
+
+
+def _check_int(value: Any, name: str, low: int, high: int | None = None) -> int:
+    ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+    if not ok or value < low or (high is not None and value > high):
+        wanted = f">= {low}" if high is None else f"in {low}..{high}"
+        raise InvalidInputError(f"Expected {name} to be an integer {wanted}, got {value!r}.")
+    return int(value)
 
 
 class AprilTagBackend:
@@ -49,36 +66,68 @@ class AprilTagBackend:
         threads: int = 1,
         max_hamming: int = 2,
     ) -> None:
-        import apriltag  # the C extension loads libapriltag.so.3; see docs/conventions.md
-
         self.families = tuple(get_family(f).name for f in families)
-        self._detectors: list[tuple[str, Any]] = []
+        try:
+            decimate = float(decimate)
+            blur = float(blur)
+        except (TypeError, ValueError) as exc:
+            raise InvalidInputError(
+                f"Expected decimate and blur to be numbers, got {decimate!r} and {blur!r}."
+            ) from exc
+        if not (math.isfinite(decimate) and decimate >= 1.0):
+            raise InvalidInputError(
+                f"Expected decimate to be a finite number >= 1, got {decimate}."
+            )
+        if not math.isfinite(blur):
+            raise InvalidInputError(f"Expected blur to be a finite number, got {blur}.")
         for name in self.families:
-            family = get_family(name)
-            if family.apriltag is None:
+            if get_family(name).apriltag is None:
                 raise InvalidInputError(
                     f"Expected a family the apriltag backend decodes, got {name!r}; "
                     "use backend='aruco' for OpenCV's dictionaries."
                 )
+        self.decimate = decimate
+        self._settings = {
+            "threads": _check_int(threads, "threads", 1),
+            "maxhamming": _check_int(max_hamming, "max_hamming", 0, MAX_HAMMING),
+            "blur": blur,
+            "refine_edges": bool(refine_edges),
+        }
+        self._detectors = self._build(decimate)
+        self._full: list[tuple[str, Any]] | None = None  # decimation 1, for small images
+        # The C detector keeps per-call state: one call at a time per detector object.
+        self._lock = threading.Lock()
+
+    def _build(self, decimate: float) -> list[tuple[str, Any]]:
+        import apriltag  # the C extension loads libapriltag.so.3; see docs/conventions.md
+
+        detectors = []
+        for name in self.families:
             try:
                 detector = apriltag.apriltag(
-                    family.apriltag,
-                    threads=int(threads),
-                    maxhamming=int(max_hamming),
-                    decimate=float(decimate),
-                    blur=float(blur),
-                    refine_edges=bool(refine_edges),
+                    get_family(name).apriltag, decimate=decimate, **self._settings
                 )
             except (RuntimeError, ValueError) as exc:
                 raise InvalidInputError(f"AprilTag detector for {name!r} refused: {exc}") from exc
-            self._detectors.append((name, detector))
-        # The C detector keeps per-call state: one call at a time per detector object.
-        self._lock = threading.Lock()
+            detectors.append((name, detector))
+        return detectors
+
+    def _detectors_for(self, gray: GrayImage) -> list[tuple[str, Any]]:
+        """The detectors to run on an image: an image too small to decimate safely is
+        searched at full resolution; one too small to hold a tag is not searched."""
+        side = min(gray.shape[:2])
+        if side < MIN_SIDE_PX:
+            return []
+        if side // self.decimate >= MIN_SIDE_PX:
+            return self._detectors
+        if self._full is None:
+            self._full = self._build(1.0)
+        return self._full
 
     def detect(self, gray: GrayImage) -> list[Detection]:
         results: list[Detection] = []
         with self._lock:
-            raw = [(name, detector.detect(gray)) for name, detector in self._detectors]
+            raw = [(name, detector.detect(gray)) for name, detector in self._detectors_for(gray)]
         for name, detections in raw:
             for det in detections:
                 corners = (
