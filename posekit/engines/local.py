@@ -243,7 +243,14 @@ def run_batch(
     pending: deque[tuple[list[Unit], Future[list[UnitResult]]]] = deque()
 
     def submit(chunk: list[Unit]) -> Future[list[UnitResult]]:
-        return (pool.executor if pool is not None else executor).submit(process_chunk, chunk)  # type: ignore[union-attr]
+        if pool is None:
+            return executor.submit(process_chunk, chunk)  # type: ignore[union-attr]
+        try:
+            return pool.executor.submit(process_chunk, chunk)
+        except BrokenProcessPool as exc:  # a worker died since the last result: retried below
+            lost: Future[list[UnitResult]] = Future()
+            lost.set_exception(exc)
+            return lost
 
     def drain(keep: int) -> Iterator[UnitResult]:
         while len(pending) > keep:
