@@ -58,6 +58,19 @@ def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", choices=("apriltag", "aruco"), default="apriltag")
     parser.add_argument("--decimate", type=float, help="AprilTag quad decimation (default 2)")
     parser.add_argument(
+        "--max-hamming",
+        type=int,
+        metavar="BITS",
+        help="AprilTag bit errors corrected (default per family: 2; tag25h9 1; tagCircle21h7 "
+        "and tag16h5 0, since they decode noise as tags above that)",
+    )
+    parser.add_argument(
+        "--min-margin",
+        type=float,
+        metavar="MARGIN",
+        help="AprilTag decision-margin floor (default per family: 0; tag16h5 25, tag25h9 5)",
+    )
+    parser.add_argument(
         "--no-refine",
         action="store_true",
         help="keep the backend's corners (no sub-pixel edge fit)",
@@ -117,6 +130,12 @@ def detector_config(args: argparse.Namespace) -> DetectorConfig:
         if args.backend != "apriltag":
             raise UsageError("--decimate applies to the apriltag backend only.")
         options["decimate"] = args.decimate
+    for flag, key in (("--max-hamming", "max_hamming"), ("--min-margin", "min_margin")):
+        value = getattr(args, key)
+        if value is not None:
+            if args.backend != "apriltag":
+                raise UsageError(f"{flag} applies to the apriltag backend only.")
+            options[key] = value
     layout = Layout.from_file(args.layout) if args.layout else None
     if layout is not None and camera is None and args.fov is None:
         raise UsageError("--layout needs a camera: pass --camera FILE (or --fov DEGREES).")

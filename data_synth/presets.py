@@ -107,6 +107,18 @@ PRESETS: dict[str, Preset] = {
             families=("DICT_4X4_50", "DICT_6X6_250"),
             distance=(0.6, 2.5),
         ),
+        Preset(
+            "tag16h5",
+            "FRC 2023's weak family: tag16h5 at 0.6-5 m, tilt <= 60 deg",
+            families=("tag16h5",),
+            distance=(0.6, 5.0),
+        ),
+        Preset(
+            "negatives",
+            "no tags: textures and 20-60 random dark and light quads (ghost-tag bait)",
+            tags=(0, 0),
+            extra={"clutter": 40.0},
+        ),
     )
 }
 
@@ -199,6 +211,8 @@ def make_scene(preset: Preset | str, seed: int) -> SceneSpec:
         placed.append((centre, radius))
         tags.append(TagSpec(fam.name, tag_id, p.tag_size, as_mat3(R.tolist()), as_vec3(t.tolist())))
     occluders: tuple[Occluder, ...] = ()
+    if p.extra.get("clutter"):
+        occluders = tuple(_clutter(rng, p, int(p.extra["clutter"])))
     if p.occlusion and placed:
         polys = []
         for centre, radius in placed:
@@ -233,6 +247,24 @@ def make_scene(preset: Preset | str, seed: int) -> SceneSpec:
         jpeg_quality=jpeg,
         occluders=occluders,
     )
+
+
+def _clutter(rng: np.random.Generator, p: Preset, mean: int) -> list[Occluder]:
+    """Random convex quads, 8-160 px, of random gray: square-ish shapes a detector tries."""
+    quads = []
+    for _ in range(int(rng.integers(mean // 2, 3 * mean // 2 + 1))):
+        centre = rng.uniform([0, 0], [p.width, p.height])
+        size = rng.uniform(8.0, 160.0)
+        angle = rng.uniform(0, np.pi / 2)
+        aspect = rng.uniform(0.6, 1.6)
+        corners = []
+        for k in range(4):
+            a = angle + k * np.pi / 2 + rng.uniform(-0.15, 0.15)
+            r = size / 2 * (aspect if k % 2 else 1.0)
+            corners.append(tuple(map(float, centre + r * np.array([np.cos(a), np.sin(a)]))))
+        gray = float(rng.choice([rng.uniform(0, 60), rng.uniform(180, 255)]))
+        quads.append(Occluder(tuple(corners), gray))  # type: ignore[arg-type]
+    return quads
 
 
 def make_scenes(preset: Preset | str, count: int, seed: int = 0) -> list[SceneSpec]:

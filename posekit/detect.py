@@ -68,7 +68,8 @@ class Detector:
         fails keeps the backend's corners (``Detection.refined`` is False).
     **options
         Backend tuning with the libraries' defaults: apriltag ``decimate=2.0, blur=0.0,
-        refine_edges=True, threads=1, max_hamming=2``; aruco ``corner_refinement="subpix",
+        refine_edges=True, threads=1``, and per family ``max_hamming`` and ``min_margin``
+        (``AprilTagBackend``); aruco ``corner_refinement="subpix",
         parameters={...}`` (``cv2.aruco.DetectorParameters`` attributes).
     """
 

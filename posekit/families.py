@@ -40,6 +40,12 @@ class Family:
     opencv_turns : int
         Quarter turns (counter-clockwise as seen) that take OpenCV's marker image to the
         family's upright image; 2 for OpenCV's AprilTag dictionaries.
+    max_hamming : int
+        The apriltag backend's default for the bit errors it corrects: the C library's 2 where
+        the family's minimum distance keeps noise out, less for weak families.
+    min_margin : float
+        The apriltag backend's default floor on the decision margin (ghost tags decode with
+        small margins). ``docs/conventions.md`` gives the measurements behind both.
     """
 
     name: str
@@ -49,6 +55,8 @@ class Family:
     total_width: int
     reversed_border: bool = False
     opencv_turns: int = 0
+    max_hamming: int = 2
+    min_margin: float = 0.0
 
     @property
     def data_bits(self) -> int:
@@ -64,10 +72,19 @@ def _aruco(name: str, bits: int) -> Family:
     return Family(name, None, int(getattr(cv2.aruco, name)), bits + 2, bits + 4)
 
 
-def _apriltag(name: str, opencv_name: str | None, bits_at_border: int, total: int) -> Family:
+def _apriltag(
+    name: str,
+    opencv_name: str | None,
+    bits_at_border: int,
+    total: int,
+    max_hamming: int = 2,
+    min_margin: float = 0.0,
+) -> Family:
     opencv = None if opencv_name is None else int(getattr(cv2.aruco, opencv_name))
     reversed_border = total - bits_at_border > 2
-    return Family(name, name, opencv, bits_at_border, total, reversed_border, 2)
+    return Family(
+        name, name, opencv, bits_at_border, total, reversed_border, 2, max_hamming, min_margin
+    )
 
 
 FAMILIES: dict[str, Family] = {
@@ -75,9 +92,10 @@ FAMILIES: dict[str, Family] = {
     for f in (
         _apriltag("tag36h11", "DICT_APRILTAG_36h11", 8, 10),
         _apriltag("tag36h10", "DICT_APRILTAG_36h10", 8, 10),
-        _apriltag("tag25h9", "DICT_APRILTAG_25h9", 7, 9),
-        _apriltag("tag16h5", "DICT_APRILTAG_16h5", 6, 8),
-        _apriltag("tagCircle21h7", None, 5, 9),
+        # Weak families: see docs/conventions.md, "Ghost tags", for the measurements.
+        _apriltag("tag25h9", "DICT_APRILTAG_25h9", 7, 9, max_hamming=1, min_margin=5.0),
+        _apriltag("tag16h5", "DICT_APRILTAG_16h5", 6, 8, max_hamming=0, min_margin=25.0),
+        _apriltag("tagCircle21h7", None, 5, 9, max_hamming=0),
         _apriltag("tagCircle49h12", None, 5, 11),
         _apriltag("tagStandard41h12", None, 5, 9),
         _apriltag("tagStandard52h13", None, 6, 10),

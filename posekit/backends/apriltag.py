@@ -49,9 +49,11 @@ def _check_int(value: Any, name: str, low: int, high: int | None = None) -> int:
 class AprilTagBackend:
     """Detect AprilTag families with the AprilTag 3 library.
 
-    Parameters take the libraries' defaults: ``decimate=2.0``,
-    ``blur=0.0``, ``refine_edges=True``, ``threads=1`` (apriltag-python's) and ``max_hamming=2``
-    (the C library's own default for a family; apriltag-python's is 1).
+    Parameters take the libraries' defaults: ``decimate=2.0``, ``blur=0.0``,
+    ``refine_edges=True``, ``threads=1`` (apriltag-python's). ``max_hamming`` (bits corrected)
+    and ``min_margin`` (decision-margin floor) default per family (``Family.max_hamming``,
+    ``Family.min_margin``): 2 and 0 where the family's code distance keeps noise out, as the C
+    library does; 0 and 25 for tag16h5, 1 and 5 for tag25h9, 0 for tagCircle21h7.
     """
 
     name = "apriltag"
@@ -64,7 +66,8 @@ class AprilTagBackend:
         blur: float = 0.0,
         refine_edges: bool = True,
         threads: int = 1,
-        max_hamming: int = 2,
+        max_hamming: int | None = None,
+        min_margin: float | None = None,
     ) -> None:
         self.families = tuple(get_family(f).name for f in families)
         try:
@@ -86,10 +89,31 @@ class AprilTagBackend:
                     f"Expected a family the apriltag backend decodes, got {name!r}; "
                     "use backend='aruco' for OpenCV's dictionaries."
                 )
+        if max_hamming is not None:
+            _check_int(max_hamming, "max_hamming", 0, MAX_HAMMING)
+        if min_margin is not None:
+            try:
+                min_margin = float(min_margin)
+            except (TypeError, ValueError) as exc:
+                raise InvalidInputError(
+                    f"Expected min_margin to be a number, got {min_margin!r}."
+                ) from exc
+            if not (math.isfinite(min_margin) and min_margin >= 0.0):
+                raise InvalidInputError(
+                    f"Expected min_margin to be a finite number >= 0, got {min_margin}."
+                )
+        #: Per family: (bits corrected, decision-margin floor); the family's defaults unless
+        #: given (docs/conventions.md, "Ghost tags").
+        self.acceptance = {
+            name: (
+                get_family(name).max_hamming if max_hamming is None else int(max_hamming),
+                get_family(name).min_margin if min_margin is None else min_margin,
+            )
+            for name in self.families
+        }
         self.decimate = decimate
         self._settings = {
             "threads": _check_int(threads, "threads", 1),
-            "maxhamming": _check_int(max_hamming, "max_hamming", 0, MAX_HAMMING),
             "blur": blur,
             "refine_edges": bool(refine_edges),
         }
@@ -105,7 +129,10 @@ class AprilTagBackend:
         for name in self.families:
             try:
                 detector = apriltag.apriltag(
-                    get_family(name).apriltag, decimate=decimate, **self._settings
+                    get_family(name).apriltag,
+                    decimate=decimate,
+                    maxhamming=self.acceptance[name][0],
+                    **self._settings,
                 )
             except (RuntimeError, ValueError) as exc:
                 raise InvalidInputError(f"AprilTag detector for {name!r} refused: {exc}") from exc
@@ -129,7 +156,10 @@ class AprilTagBackend:
         with self._lock:
             raw = [(name, detector.detect(gray)) for name, detector in self._detectors_for(gray)]
         for name, detections in raw:
+            floor = self.acceptance[name][1]
             for det in detections:
+                if det["margin"] < floor:
+                    continue  # a ghost: noise decodes with a small margin
                 corners = (
                     np.asarray(det["lb-rb-rt-lt"], dtype=np.float64)[_TO_POSEKIT_ORDER]
                     - APRILTAG_PIXEL_OFFSET

@@ -23,8 +23,13 @@ def _measured(preset: str):  # type: ignore[no-untyped-def]
     return measure(preset, entry["scenes"], entry["seed"])
 
 
+#: Presets without tags: nothing to be accurate about; tests/test_ghosts.py checks them.
+TAGLESS = {name for name, preset in PRESETS.items() if preset.tags == (0, 0)}
+
+
 def test_every_preset_has_thresholds() -> None:
-    assert set(THRESHOLDS) == set(PRESETS)
+    assert {"negatives"} == TAGLESS
+    assert set(THRESHOLDS) == set(PRESETS) - TAGLESS
     for name, entry in THRESHOLDS.items():
         assert set(CHECKS) <= set(entry), f"{name} lacks {set(CHECKS) - set(entry)}"
 
