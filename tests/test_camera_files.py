@@ -33,16 +33,6 @@ EXPECTED = {
         480,
         "pinhole",
     ),
-    "out_camera_data.yml": (
-        657.46697944293521,
-        657.46697944293521,
-        319.5,
-        239.5,
-        [-0.41802327176423804, 0.50715244063187526, 0, 0, -0.57843597214487474],
-        640,
-        480,
-        "pinhole",
-    ),
     "out_camera_data_fisheye.yml": (
         461.21578604562195,
         460.89962740398932,
@@ -130,6 +120,8 @@ EXPECTED = {
     "visp_camera.json": (1089.9, 1090.1, 326.1, 230.5, [-0.196, 0, 0, 0], None, None, "pinhole"),
     "visp_plain.json": (1129.0, 1130.6, 317.9, 229.1, [], None, None, "pinhole"),
 }
+#: The 4.x sample writes the same calibration as 2.4 did, under the new spellings.
+EXPECTED["out_camera_data.yml"] = EXPECTED["out_camera_data_2.4.xml"]
 ROS = (615.2, 615.9, 318.7, 241.3, [0.102, -0.211, 0.0011, -0.0007, 0.0], 640, 480, "pinhole")
 for _name in (
     "ros_camera_info.yaml",

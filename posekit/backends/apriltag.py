@@ -38,6 +38,18 @@ MIN_SIDE_PX = 8
 MAX_HAMMING = 3
 
 
+def _check_number(value: Any, name: str, low: float) -> float:
+    """A finite float >= ``low`` (``-inf``: any finite number), or InvalidInputError."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"Expected {name} to be a number, got {value!r}.") from exc
+    if not (math.isfinite(number) and number >= low):
+        bound = "" if low == -math.inf else f" >= {low:g}"
+        raise InvalidInputError(f"Expected {name} to be a finite number{bound}, got {value!r}.")
+    return number
+
+
 def _check_int(value: Any, name: str, low: int, high: int | None = None) -> int:
     ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
     if not ok or value < low or (high is not None and value > high):
@@ -70,19 +82,8 @@ class AprilTagBackend:
         min_margin: float | None = None,
     ) -> None:
         self.families = tuple(get_family(f).name for f in families)
-        try:
-            decimate = float(decimate)
-            blur = float(blur)
-        except (TypeError, ValueError) as exc:
-            raise InvalidInputError(
-                f"Expected decimate and blur to be numbers, got {decimate!r} and {blur!r}."
-            ) from exc
-        if not (math.isfinite(decimate) and decimate >= 1.0):
-            raise InvalidInputError(
-                f"Expected decimate to be a finite number >= 1, got {decimate}."
-            )
-        if not math.isfinite(blur):
-            raise InvalidInputError(f"Expected blur to be a finite number, got {blur}.")
+        decimate = _check_number(decimate, "decimate", 1.0)
+        blur = _check_number(blur, "blur", -math.inf)
         for name in self.families:
             if get_family(name).apriltag is None:
                 raise InvalidInputError(
@@ -92,16 +93,7 @@ class AprilTagBackend:
         if max_hamming is not None:
             _check_int(max_hamming, "max_hamming", 0, MAX_HAMMING)
         if min_margin is not None:
-            try:
-                min_margin = float(min_margin)
-            except (TypeError, ValueError) as exc:
-                raise InvalidInputError(
-                    f"Expected min_margin to be a number, got {min_margin!r}."
-                ) from exc
-            if not (math.isfinite(min_margin) and min_margin >= 0.0):
-                raise InvalidInputError(
-                    f"Expected min_margin to be a finite number >= 0, got {min_margin}."
-                )
+            min_margin = _check_number(min_margin, "min_margin", 0.0)
         #: Per family: (bits corrected, decision-margin floor); the family's defaults unless
         #: given (docs/conventions.md, "Ghost tags").
         self.acceptance = {
