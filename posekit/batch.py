@@ -10,15 +10,15 @@ from __future__ import annotations
 import os
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from posekit.engines.local import check_batch, run_batch
+from posekit.engines.local import run_batch
 from posekit.errors import InvalidInputError, OutputError, OutputExistsError
 from posekit.inputs import expand_inputs
-from posekit.pipeline import DetectorConfig
+from posekit.pipeline import DetectorConfig, UnitResult
 from posekit.records import SCHEMA, RecordWriter
 
 __all__ = [
@@ -99,23 +99,18 @@ def _progress(total: int | None, quiet: bool) -> Any:
 
 
 def _drive(
-    items: list[tuple[str, str]],
-    config: DetectorConfig,
+    results: Iterator[UnitResult],
+    total: int,
     writer: RecordWriter,
     *,
-    workers: int,
-    every: int,
-    annotate_dir: Path | None,
     quiet: bool,
     warn: Callable[[str], None],
 ) -> BatchSummary:
     summary = BatchSummary()
-    bar = _progress(len(items), quiet)
+    bar = _progress(total, quiet)
     start = time.perf_counter()
     try:
-        for result in run_batch(
-            items, config, workers=workers, every=every, annotate_dir=annotate_dir
-        ):
+        for result in results:
             summary.images += 1
             if result.error is not None:
                 summary.failures.append((result.source, result.error))
@@ -138,14 +133,16 @@ def _prepare(
     workers: int | None,
     every: int,
     recursive: bool,
-) -> tuple[list[tuple[str, str]], int]:
-    """The inputs, and the worker count, once everything but the output is checked."""
+    annotate_dir: Path | None = None,
+) -> tuple[Iterator[UnitResult], int]:
+    """The batch's results (not started) and the input count, once everything but the output
+    is checked (``run_batch`` checks the configuration when called)."""
     items = expand_inputs(inputs, recursive=recursive)
     if not items:
         raise InvalidInputError(f"No input images found in {', '.join(map(str, inputs))}.")
     count = workers if workers is not None else os.cpu_count() or 1
-    check_batch(config, workers=count, every=every)
-    return items, count
+    results = run_batch(items, config, workers=count, every=every, annotate_dir=annotate_dir)
+    return results, len(items)
 
 
 def detect_files(
@@ -167,19 +164,10 @@ def detect_files(
     (:func:`format_for`). Nothing is created before the configuration has been checked.
     """
     fmt = format_for(out, fmt)
-    items, count = _prepare(inputs, config, workers, every, recursive)
+    results, total = _prepare(inputs, config, workers, every, recursive)
     stream, close = _open_output(out, force)
     try:
-        return _drive(
-            items,
-            config,
-            RecordWriter(stream, fmt),
-            workers=count,
-            every=every,
-            annotate_dir=None,
-            quiet=quiet,
-            warn=warn,
-        )
+        return _drive(results, total, RecordWriter(stream, fmt), quiet=quiet, warn=warn)
     finally:
         if close:
             stream.close()
@@ -198,8 +186,8 @@ def annotate_files(
     warn: Callable[[str], None] = warn_stderr,
 ) -> BatchSummary:
     """``posekit annotate``: annotated images under ``out_dir`` and ``out_dir/poses.jsonl``."""
-    items, count = _prepare(inputs, config, workers, every, recursive)
     directory = Path(out_dir)
+    results, total = _prepare(inputs, config, workers, every, recursive, directory)
     records = directory / "poses.jsonl"
     if records.exists() and not force:
         raise OutputExistsError(f"{records}: already exists.")
@@ -209,13 +197,4 @@ def annotate_files(
     except OSError as exc:
         raise OutputError(f"{records}: cannot write the output: {exc.strerror or exc}.") from exc
     with stream:
-        return _drive(
-            items,
-            config,
-            RecordWriter(stream, "jsonl"),
-            workers=count,
-            every=every,
-            annotate_dir=directory,
-            quiet=quiet,
-            warn=warn,
-        )
+        return _drive(results, total, RecordWriter(stream, "jsonl"), quiet=quiet, warn=warn)

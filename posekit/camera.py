@@ -19,7 +19,7 @@ import numpy.typing as npt
 from posekit.errors import CameraFileError, InvalidInputError
 from posekit.validation import FloatArray, as_float_array, check_trailing_shape
 
-__all__ = ["Camera", "DistortionModel", "corners_jacobian", "point_jacobian"]
+__all__ = ["Camera", "DistortionModel", "check_hfov", "corners_jacobian", "point_jacobian"]
 
 DistortionModel = Literal["pinhole", "fisheye"]
 
@@ -128,8 +128,7 @@ class Camera:
         Square pixels, principal point at the image centre, no distortion. Poses from it are
         only as good as that guess; calibrate for real work.
         """
-        if not 0.0 < hfov_deg < 180.0:
-            raise InvalidInputError(f"Expected hfov_deg in (0, 180), got {hfov_deg}.")
+        hfov_deg = check_hfov(hfov_deg)
         fx = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
         return cls.from_intrinsics(
             fx, fx, (width - 1) / 2.0, (height - 1) / 2.0, width=width, height=height
@@ -303,6 +302,17 @@ class Camera:
             f"Camera(fx={self.fx:.3f}, fy={self.fy:.3f}, cx={self.cx:.3f}, cy={self.cy:.3f}, "
             f"{self.model}, {self.dist.size} coefficients, {size})"
         )
+
+
+def check_hfov(hfov_deg: Any) -> float:
+    """A horizontal field of view in degrees, in (0, 180), or InvalidInputError."""
+    try:
+        value = float(hfov_deg)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"Expected hfov_deg to be a number, got {hfov_deg!r}.") from exc
+    if not 0.0 < value < 180.0:
+        raise InvalidInputError(f"Expected hfov_deg in (0, 180), got {hfov_deg}.")
+    return value
 
 
 def point_jacobian(f: Callable[[FloatArray], FloatArray], points: npt.ArrayLike) -> FloatArray:

@@ -10,7 +10,7 @@ import numpy as np
 
 from posekit.backends.apriltag import AprilTagBackend
 from posekit.backends.aruco import ArucoBackend
-from posekit.camera import Camera
+from posekit.camera import Camera, check_hfov
 from posekit.detection import Backend, Detection
 from posekit.errors import InvalidInputError
 from posekit.families import get_family
@@ -93,17 +93,10 @@ class Detector:
             raise InvalidInputError(
                 f"Expected backend to be one of {', '.join(BACKENDS)}, got {backend!r}."
             )
-        if camera is not None and not isinstance(camera, Camera):
-            raise InvalidInputError(
-                f"Expected camera to be a posekit.Camera, got {type(camera).__name__}."
-            )
+        _check_camera(camera)
         if camera is not None and hfov_deg is not None:
             raise InvalidInputError("Expected a camera or a field of view, got both.")
-        if hfov_deg is not None:
-            hfov_deg = check_positive(hfov_deg, "hfov_deg")
-            if not hfov_deg < 180.0:
-                raise InvalidInputError(f"Expected hfov_deg in (0, 180), got {hfov_deg!r}.")
-        self.hfov_deg = hfov_deg
+        self.hfov_deg = None if hfov_deg is None else check_hfov(hfov_deg)
         self._fov_cameras: dict[tuple[int, int], Camera] = {}
         self.families = tuple(get_family(f).name for f in families)
         self._cells = {f: get_family(f).width_at_border for f in self.families}
@@ -202,6 +195,13 @@ class Detector:
         )
 
 
+def _check_camera(camera: Any) -> None:
+    if camera is not None and not isinstance(camera, Camera):
+        raise InvalidInputError(
+            f"Expected camera to be a posekit.Camera, got {type(camera).__name__}."
+        )
+
+
 _CACHE: dict[tuple[Any, ...], Detector] = {}
 _CACHE_LOCK = threading.Lock()
 
@@ -230,11 +230,12 @@ def detect(
     """
     if isinstance(families, str):
         families = (families,)
+    _check_camera(camera)  # before the key: a wrong type must not share a camera-less entry
     try:
         key = (
             tuple(families),
             backend,
-            None if camera is None or not isinstance(camera, Camera) else camera.key(),
+            None if camera is None else camera.key(),
             repr(tag_size),
             repr(sorted((tag_sizes or {}).items(), key=repr)),
             refine,

@@ -25,31 +25,32 @@ def load_image(path: str | Path) -> npt.NDArray[Any]:
         raise ImageError(f"{file}: not a file.")
     if file.stat().st_size == 0:
         raise ImageError(f"{file}: empty file, not an image.")
-    try:
-        image = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
-    except cv2.error as exc:  # a header declaring more pixels than OpenCV decodes, say
-        raise ImageError(f"{file}: not a readable image ({_cv2_reason(exc)}).") from exc
-    if image is not None:
-        if _truncated_jpeg(file):
-            raise ImageError(
-                f"{file}: truncated JPEG (no end-of-image marker after the image data); "
-                "libjpeg decoded only part of it."
-            )
-        return image
-    # Read the bytes ourselves, to say why: unreadable, or not an image. A path OpenCV
-    # cannot open (non-ASCII on Windows) is decoded from them.
-    try:
-        data = np.fromfile(file, dtype=np.uint8)
-    except OSError as exc:
-        raise ImageError(f"{file}: cannot read image: {exc.strerror}.") from exc
-    if not str(file).isascii():
-        try:
-            image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
-        except cv2.error as exc:
-            raise ImageError(f"{file}: not a readable image ({_cv2_reason(exc)}).") from exc
+    image = _decode(file)
     if image is None:
         raise ImageError(f"{file}: not a readable image (corrupt, truncated or unknown format).")
+    if _truncated_jpeg(file):
+        raise ImageError(
+            f"{file}: truncated JPEG (no end-of-image marker after the image data); "
+            "libjpeg decoded only part of it."
+        )
     return image
+
+
+def _decode(file: Path) -> npt.NDArray[Any] | None:
+    """OpenCV's decode of a file, None if it is no image. When OpenCV refuses it, the bytes
+    are read to say why (unreadable, or not an image), and a path OpenCV cannot open
+    (non-ASCII on Windows) is decoded from them."""
+    try:
+        image = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
+        if image is not None:
+            return image
+        try:
+            data = np.fromfile(file, dtype=np.uint8)
+        except OSError as exc:
+            raise ImageError(f"{file}: cannot read image: {exc.strerror}.") from exc
+        return None if str(file).isascii() else cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    except cv2.error as exc:  # a header declaring more pixels than OpenCV decodes, say
+        raise ImageError(f"{file}: not a readable image ({_cv2_reason(exc)}).") from exc
 
 
 _JPEG_START, _JPEG_END, _JPEG_SCAN = b"\xff\xd8", b"\xff\xd9", b"\xff\xda"

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from posekit.errors import InvalidInputError
+from posekit.validation import check_int
 
 __all__ = ["IMAGE_SUFFIXES", "VIDEO_SUFFIXES", "Unit", "expand_inputs", "iter_units"]
 
@@ -83,8 +83,7 @@ def expand_inputs(paths: Sequence[str | Path], *, recursive: bool = False) -> li
 
 def iter_units(items: Iterable[tuple[str, str]], *, every: int = 1) -> Iterator[Unit]:
     """One unit per image file, and one per ``every``-th frame of each video (read here)."""
-    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
-        raise InvalidInputError(f"Expected every to be an integer >= 1, got {every!r}.")
+    check_int(every, "every", 1)
     for source, name in items:
         if Path(source).suffix.lower() not in VIDEO_SUFFIXES:
             yield Unit(source, name)

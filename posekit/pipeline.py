@@ -86,8 +86,13 @@ class UnitResult:
 class Pipeline:
     """A worker's detector, layout and annotation folder, and what it does with each image."""
 
-    def __init__(self, config: DetectorConfig, annotate_dir: str | Path | None = None) -> None:
-        self.detector = config.build()
+    def __init__(
+        self,
+        config: DetectorConfig,
+        annotate_dir: str | Path | None = None,
+        detector: Detector | None = None,
+    ) -> None:
+        self.detector = detector if detector is not None else config.build()
         self.layout = config.layout
         self.annotate_dir = None if annotate_dir is None else Path(annotate_dir)
 

@@ -8,6 +8,7 @@ offending index.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -18,6 +19,8 @@ from posekit.errors import InvalidInputError
 __all__ = [
     "as_float_array",
     "check_finite",
+    "check_int",
+    "check_number",
     "check_positive",
     "check_trailing_shape",
     "first_index",
@@ -83,3 +86,24 @@ def check_positive(value: float, name: str) -> float:
     if not np.isfinite(number) or number <= 0.0:
         raise InvalidInputError(f"Expected {name} to be a finite number > 0, got {value!r}.")
     return number
+
+
+def check_number(value: Any, name: str, low: float = -math.inf) -> float:
+    """Check that a scalar is a finite number >= ``low`` (by default any finite number)."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"Expected {name} to be a number, got {value!r}.") from exc
+    if not (math.isfinite(number) and number >= low):
+        bound = "" if low == -math.inf else f" >= {low:g}"
+        raise InvalidInputError(f"Expected {name} to be a finite number{bound}, got {value!r}.")
+    return number
+
+
+def check_int(value: Any, name: str, low: int, high: int | None = None) -> int:
+    """Check that a scalar is an integer (not a bool) in ``low..high``."""
+    ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+    if not ok or value < low or (high is not None and value > high):
+        wanted = f">= {low}" if high is None else f"in {low}..{high}"
+        raise InvalidInputError(f"Expected {name} to be an integer {wanted}, got {value!r}.")
+    return int(value)

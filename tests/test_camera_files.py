@@ -74,16 +74,6 @@ EXPECTED = {
         480,
         "pinhole",
     ),
-    "kalibr_imucam_chain.yaml": (
-        458.654,
-        457.296,
-        367.215,
-        248.375,
-        [-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05],
-        752,
-        480,
-        "pinhole",
-    ),
     "camchain_equidistant.yaml": (
         190.97847715128717,
         190.9733070521226,
@@ -120,6 +110,8 @@ EXPECTED = {
     "visp_camera.json": (1089.9, 1090.1, 326.1, 230.5, [-0.196, 0, 0, 0], None, None, "pinhole"),
     "visp_plain.json": (1129.0, 1130.6, 317.9, 229.1, [], None, None, "pinhole"),
 }
+#: OpenVINS's chain copies Kalibr's cam0.
+EXPECTED["kalibr_imucam_chain.yaml"] = EXPECTED["camchain.yaml#cam0"]
 #: The 4.x sample writes the same calibration as 2.4 did, under the new spellings.
 EXPECTED["out_camera_data.yml"] = EXPECTED["out_camera_data_2.4.xml"]
 ROS = (615.2, 615.9, 318.7, 241.3, [0.102, -0.211, 0.0011, -0.0007, 0.0], 640, 480, "pinhole")

@@ -389,3 +389,12 @@ def test_a_tag_in_an_image_too_small_to_decimate_is_still_found(one_tag: tuple) 
     found = posekit.Detector(decimate=2 * min(crop.shape[:2]) / 7).detect(crop)
     assert [d.id for d in found] == [truth.id]
     np.testing.assert_allclose(found[0].corners, corners - [x0, y0], atol=0.5)
+
+
+def test_a_wrong_camera_type_is_refused_even_after_a_camera_less_call() -> None:
+    """detect()'s cache used to key a non-Camera camera as None: after a call without a
+    camera, detect(camera="x") reused that detector and silently posed nothing."""
+    image = np.zeros((48, 64), np.uint8)
+    assert posekit.detect(image, tag_size=0.16) == []
+    with pytest.raises(InvalidInputError, match=r"posekit\.Camera, got str"):
+        posekit.detect(image, camera="camera.yaml", tag_size=0.16)  # type: ignore[arg-type]

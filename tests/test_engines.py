@@ -154,3 +154,17 @@ def test_a_bad_configuration_fails_before_any_worker_starts(folder: Path, tmp_pa
         assert len(done.stderr.strip().splitlines()) == 1, (extra, done.stderr)
         assert "Traceback" not in done.stderr and not out.exists(), extra
     shutil.rmtree(tmp_path, ignore_errors=True)
+
+
+def test_run_batch_checks_when_called_and_starts_nothing_until_iterated() -> None:
+    from posekit.engines.local import run_batch
+    from posekit.errors import InvalidInputError
+    from posekit.pipeline import DetectorConfig
+
+    with pytest.raises(InvalidInputError, match="tag99h1"):
+        run_batch([("x.png", "x.png")], DetectorConfig(families=("tag99h1",)), workers=2)
+    before = set(descendants(os.getpid()))  # a fork server of an earlier test may live on
+    results = run_batch([("missing.png", "missing.png")], DetectorConfig(), workers=2)
+    assert set(descendants(os.getpid())) == before  # no pool yet
+    (only,) = list(results)
+    assert only.error is not None and "missing.png" in only.error

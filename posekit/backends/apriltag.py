@@ -20,6 +20,7 @@ from posekit.detection import Detection, quad_center
 from posekit.errors import InvalidInputError
 from posekit.families import get_family
 from posekit.image import GrayImage
+from posekit.validation import check_int, check_number
 
 __all__ = ["APRILTAG_PIXEL_OFFSET", "AprilTagBackend"]
 
@@ -36,26 +37,6 @@ _TO_POSEKIT_ORDER = [3, 2, 1, 0]
 MIN_SIDE_PX = 8
 #: The largest Hamming distance the library corrects (its decode table grows with it).
 MAX_HAMMING = 3
-
-
-def _check_number(value: Any, name: str, low: float) -> float:
-    """A finite float >= ``low`` (``-inf``: any finite number), or InvalidInputError."""
-    try:
-        number = float(value)
-    except (TypeError, ValueError) as exc:
-        raise InvalidInputError(f"Expected {name} to be a number, got {value!r}.") from exc
-    if not (math.isfinite(number) and number >= low):
-        bound = "" if low == -math.inf else f" >= {low:g}"
-        raise InvalidInputError(f"Expected {name} to be a finite number{bound}, got {value!r}.")
-    return number
-
-
-def _check_int(value: Any, name: str, low: int, high: int | None = None) -> int:
-    ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
-    if not ok or value < low or (high is not None and value > high):
-        wanted = f">= {low}" if high is None else f"in {low}..{high}"
-        raise InvalidInputError(f"Expected {name} to be an integer {wanted}, got {value!r}.")
-    return int(value)
 
 
 class AprilTagBackend:
@@ -82,8 +63,8 @@ class AprilTagBackend:
         min_margin: float | None = None,
     ) -> None:
         self.families = tuple(get_family(f).name for f in families)
-        decimate = _check_number(decimate, "decimate", 1.0)
-        blur = _check_number(blur, "blur", -math.inf)
+        decimate = check_number(decimate, "decimate", 1.0)
+        blur = check_number(blur, "blur", -math.inf)
         for name in self.families:
             if get_family(name).apriltag is None:
                 raise InvalidInputError(
@@ -91,9 +72,9 @@ class AprilTagBackend:
                     "use backend='aruco' for OpenCV's dictionaries."
                 )
         if max_hamming is not None:
-            _check_int(max_hamming, "max_hamming", 0, MAX_HAMMING)
+            check_int(max_hamming, "max_hamming", 0, MAX_HAMMING)
         if min_margin is not None:
-            min_margin = _check_number(min_margin, "min_margin", 0.0)
+            min_margin = check_number(min_margin, "min_margin", 0.0)
         #: Per family: (bits corrected, decision-margin floor); the family's defaults unless
         #: given (docs/conventions.md, "Ghost tags").
         self.acceptance = {
@@ -105,7 +86,7 @@ class AprilTagBackend:
         }
         self.decimate = decimate
         self._settings = {
-            "threads": _check_int(threads, "threads", 1),
+            "threads": check_int(threads, "threads", 1),
             "blur": blur,
             "refine_edges": bool(refine_edges),
         }

@@ -25,9 +25,10 @@ from typing import Any
 
 import cv2
 
-from posekit.errors import InvalidInputError
+from posekit.detect import Detector
 from posekit.inputs import Unit, iter_units
 from posekit.pipeline import DetectorConfig, Pipeline, UnitResult
+from posekit.validation import check_int
 
 __all__ = [
     "CHUNK",
@@ -95,11 +96,14 @@ def keep_freed_memory() -> bool:
     )
 
 
-def init_worker(config: DetectorConfig, annotate_dir: str | None) -> None:
-    """Set up this process as a batch worker: one OpenCV thread, malloc tuned, its pipeline."""
+def init_worker(
+    config: DetectorConfig, annotate_dir: str | None, detector: Detector | None = None
+) -> None:
+    """Set up this process as a batch worker: one OpenCV thread, malloc tuned, its pipeline
+    (around ``detector`` when one was already built from ``config``)."""
     cv2.setNumThreads(1)
     keep_freed_memory()
-    _PIPELINE[:] = [Pipeline(config, annotate_dir)]
+    _PIPELINE[:] = [Pipeline(config, annotate_dir, detector)]
 
 
 def process_chunk(units: Sequence[Unit]) -> list[UnitResult]:
@@ -177,17 +181,16 @@ def _retry_alone(pool: _Pool, chunk: Sequence[Unit]) -> Iterator[UnitResult]:
             pool.restart()
 
 
-def check_batch(config: DetectorConfig, *, workers: int = 1, every: int = 1) -> None:
-    """Raise a :class:`~posekit.errors.PosekitError` for a configuration no worker could use.
+def check_batch(config: DetectorConfig, *, workers: int = 1, every: int = 1) -> Detector:
+    """The detector a configuration builds, or a :class:`~posekit.errors.PosekitError` for a
+    configuration no worker could use.
 
     Builds the detector once in the calling process, so that a bad family, size or backend
     option is one clear error here rather than a failure in every worker.
     """
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise InvalidInputError(f"Expected workers to be an integer >= 1, got {workers!r}.")
-    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
-        raise InvalidInputError(f"Expected every to be an integer >= 1, got {every!r}.")
-    config.build()
+    check_int(workers, "workers", 1)
+    check_int(every, "every", 1)
+    return config.build()
 
 
 def run_batch(
@@ -199,14 +202,15 @@ def run_batch(
     annotate_dir: str | Path | None = None,
     executor: Executor | None = None,
 ) -> Iterator[UnitResult]:
-    """Process inputs in order; yields one result per image or video frame.
+    """Process inputs in order: one result per image or video frame.
 
     Parameters
     ----------
     items : iterable of (path, output name)
         As :func:`posekit.inputs.expand_inputs` gives them.
     config : DetectorConfig
-        Checked here first (:func:`check_batch`): a bad one raises before any worker starts.
+        Checked when this is called (:func:`check_batch`), before anything is iterated: a
+        bad one raises before any worker starts.
     workers : int
         1 runs in the calling process; more run in a process pool, each worker building its
         pipeline once. A pool worker that dies is replaced; the images it held are retried
@@ -230,12 +234,25 @@ def run_batch(
     rather than faulted in afresh for every image (:func:`keep_freed_memory`); the in-process
     worker does so in the calling process.
     """
-    check_batch(config, workers=workers, every=every)
+    detector = check_batch(config, workers=workers, every=every)
     out_dir = None if annotate_dir is None else str(annotate_dir)
+    return _results(items, config, workers, every, out_dir, executor, detector)
+
+
+def _results(
+    items: Iterable[tuple[str, str]],
+    config: DetectorConfig,
+    workers: int,
+    every: int,
+    out_dir: str | None,
+    executor: Executor | None,
+    detector: Detector,
+) -> Iterator[UnitResult]:
+    """:func:`run_batch`'s work, started by the first ``next``: workers start only then."""
     pool: _Pool | None = None
     if executor is None:
         if workers == 1:
-            init_worker(config, out_dir)
+            init_worker(config, out_dir, detector)  # the checked detector, not a second one
             executor = InlineExecutor()
         else:
             pool = _Pool(workers, config, out_dir)
