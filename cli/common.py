@@ -56,7 +56,13 @@ def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
         help="tag family (repeatable; default tag36h11)",
     )
     parser.add_argument("--backend", choices=("apriltag", "aruco"), default="apriltag")
-    parser.add_argument("--decimate", type=float, help="AprilTag quad decimation (default 2)")
+    parser.add_argument(
+        "--decimate",
+        type=float,
+        help="AprilTag quad decimation: 1, 1.5, 2, 3, ... (default 2). "
+        "2 is 3x faster than 1 but loses small tags (sides under about 40 px); "
+        "see the README's 'Speed and recall'",
+    )
     parser.add_argument(
         "--max-hamming",
         type=int,

@@ -34,6 +34,9 @@ class Preset:
     gain: tuple[float, float] = (1.0, 1.0)
     lighting_gradient: tuple[float, float] = (0.0, 0.3)
     jpeg_quality: tuple[int, int] | None = None
+    #: Gray levels of the tag's black and white cells (before gain and lighting).
+    black: tuple[float, float] = (20.0, 20.0)
+    white: tuple[float, float] = (235.0, 235.0)
     occlusion: bool = False
     min_separation_px: float = 8.0
     extra: dict[str, float] = field(default_factory=dict)
@@ -44,7 +47,7 @@ PRESETS: dict[str, Preset] = {
     for p in (
         Preset(
             "standard",
-            "issue 3's accuracy scenes: 1280x720, fx ~900, 0.16 m tags at 0.6-3.5 m, "
+            "the accuracy scenes: 1280x720, fx ~900, 0.16 m tags at 0.6-3.5 m, "
             "tilt <= 60 deg, noise 3, blur 0.8",
         ),
         Preset(
@@ -112,6 +115,19 @@ PRESETS: dict[str, Preset] = {
             "FRC 2023's weak family: tag16h5 at 0.6-5 m, tilt <= 60 deg",
             families=("tag16h5",),
             distance=(0.6, 5.0),
+        ),
+        Preset(
+            "small",
+            "small tags as real photos show them: sides 15-60 px, tilt <= 70 deg, half "
+            "the contrast, an illumination ramp, JPEG quality 80",
+            tags=(3, 8),
+            tag_size=0.06,
+            distance=(0.9, 3.6),
+            tilt_deg=(0.0, 70.0),
+            black=(60.0, 80.0),
+            white=(165.0, 185.0),
+            lighting_gradient=(0.3, 0.5),
+            jpeg_quality=(80, 80),
         ),
         Preset(
             "negatives",
@@ -245,6 +261,8 @@ def make_scene(preset: Preset | str, seed: int) -> SceneSpec:
         blur_sigma=_uniform(rng, p.blur_sigma),
         noise_sigma=_uniform(rng, p.noise_sigma),
         jpeg_quality=jpeg,
+        black=_uniform(rng, p.black),
+        white=_uniform(rng, p.white),
         occluders=occluders,
     )
 

@@ -365,6 +365,24 @@ def test_apriltag_options_that_crash_the_c_library_are_refused(options: dict) ->
         posekit.Detector(**options)
 
 
+def test_fractional_decimation_other_than_1_5_is_refused(one_tag: tuple) -> None:
+    """The library decimates by whole factors (and by 1.5) but scales its quads back by the
+    factor given: at 1.25 it finds nothing where 1, 1.5 and 2 find the tag."""
+    import apriltag
+
+    _camera, image, truth, _spec = one_tag
+    found = {
+        factor: len(apriltag.apriltag("tag36h11", decimate=factor).detect(image))
+        for factor in (1.0, 1.25, 1.5, 1.75, 2.0, 2.5)
+    }
+    assert found == {1.0: 1, 1.25: 0, 1.5: 1, 1.75: 0, 2.0: 1, 2.5: 0}
+    for factor in (1.25, 1.75, 2.5):
+        with pytest.raises(InvalidInputError, match=r"decimate to be a whole number >= 1 or 1\.5"):
+            posekit.Detector(decimate=factor)
+    for factor in (1.0, 1.5, 2.0, 3.0):
+        assert [d.id for d in posekit.Detector(decimate=factor).detect(image)] == [truth.id]
+
+
 def test_images_too_small_for_their_decimation_are_searched_not_crashed() -> None:
     """The C library segfaults below 3 rows after decimation and on 1-2 columns at a
     fractional factor; run in a child process so that a crash fails this test only."""
@@ -386,7 +404,8 @@ def test_a_tag_in_an_image_too_small_to_decimate_is_still_found(one_tag: tuple) 
     x0, y0 = np.floor(corners.min(axis=0)).astype(int) - 6
     x1, y1 = np.ceil(corners.max(axis=0)).astype(int) + 6
     crop = np.ascontiguousarray(image[y0:y1, x0:x1])
-    found = posekit.Detector(decimate=2 * min(crop.shape[:2]) / 7).detect(crop)
+    decimate = min(crop.shape[:2]) // 7 + 1  # under 8 pixels a side after decimation
+    found = posekit.Detector(decimate=float(decimate)).detect(crop)
     assert [d.id for d in found] == [truth.id]
     np.testing.assert_allclose(found[0].corners, corners - [x0, y0], atol=0.5)
 

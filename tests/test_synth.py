@@ -117,6 +117,24 @@ def test_presets_span_what_they_promise() -> None:
     assert any(t.visible_fraction < 1.0 for t in tags("occluded"))
 
 
+def test_small_preset_looks_like_the_photos_posekit_loses_tags_on() -> None:
+    """Mean sides about 15-60 px (5th to 95th percentile), tilt up to 70 deg, about half the
+    contrast of `standard`, a lighting ramp and JPEG quality 80."""
+    specs = [make_scene("small", i) for i in range(12)]
+    truths = [t for spec in specs for t in render_scene(spec)[1]]
+    sides = [
+        np.linalg.norm(t.corners - np.roll(t.corners, 1, axis=0), axis=1).mean() for t in truths
+    ]
+    low, high = np.percentile(sides, [5, 95])
+    assert 12.0 < low < 18.0 and 45.0 < high < 62.0
+    tilts = [np.degrees(np.arccos(t.R[:, 2] @ (-t.t / np.linalg.norm(t.t)))) for t in truths]
+    assert max(tilts) > 50.0 and max(tilts) <= 70.0 + 1e-9
+    standard = make_scene("standard", 0)
+    for spec in specs:
+        assert 0.4 < (spec.white - spec.black) / (standard.white - standard.black) < 0.6
+        assert spec.jpeg_quality == 80 and spec.lighting_gradient >= 0.3
+
+
 def test_synth_then_eval_report_matches_the_library(tmp_path: Path) -> None:
     data, report = tmp_path / "data", tmp_path / "report"
     made = posekit_cli(

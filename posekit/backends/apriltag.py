@@ -42,7 +42,8 @@ MAX_HAMMING = 3
 class AprilTagBackend:
     """Detect AprilTag families with the AprilTag 3 library.
 
-    Parameters take the libraries' defaults: ``decimate=2.0``, ``blur=0.0``,
+    Parameters take the libraries' defaults: ``decimate=2.0`` (a whole number or 1.5),
+    ``blur=0.0``,
     ``refine_edges=True``, ``threads=1`` (apriltag-python's). ``max_hamming`` (bits corrected)
     and ``min_margin`` (decision-margin floor) default per family (``Family.max_hamming``,
     ``Family.min_margin``): 2 and 0 where the family's code distance keeps noise out, as the C
@@ -64,6 +65,14 @@ class AprilTagBackend:
     ) -> None:
         self.families = tuple(get_family(f).name for f in families)
         decimate = check_number(decimate, "decimate", 1.0)
+        if decimate != 1.5 and not decimate.is_integer():
+            # The library decimates by floor(decimate) (1.5 has its own filter) but scales
+            # the quads back by decimate itself: other factors find no tag at all (measured
+            # on the shared photos: 1.1, 1.25, 1.75, 2.5 and 3.5 gave 0 where 2 gave 84).
+            raise InvalidInputError(
+                f"Expected decimate to be a whole number >= 1 or 1.5 (the AprilTag library "
+                f"finds no tags at other factors), got {decimate:g}."
+            )
         blur = check_number(blur, "blur", -math.inf)
         for name in self.families:
             if get_family(name).apriltag is None:
