@@ -211,7 +211,8 @@ def bench_real(passes: int) -> None:
         bare = timed(runs["library d2"], images, passes)[1]
         print(f"\n{folder}: {len(images)} photos, {total} reference tags (library d1, hamming 0)")
         print(
-            f"{'row':12s} {'recall':>7s} {'extra':>6s} {'to published':>12s} {'ms':>6s} {'x d2':>5s}"
+            f"{'row':12s} {'recall':>7s} {'extra':>6s} {'to published':>12s} "
+            f"{'ms':>6s} {'x d2':>5s}"
         )
         for name, run in runs.items():
             outputs, seconds = timed(run, images, passes)

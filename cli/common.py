@@ -10,6 +10,7 @@ from posekit.batch import DetectorConfig, warn_stderr
 from posekit.camera import Camera
 from posekit.camera_files import load_tree
 from posekit.errors import InvalidInputError, PosekitError
+from posekit.families import DICTIONARY_SUFFIXES, Family
 from posekit.layout import Layout
 from posekit.validation import check_positive
 
@@ -53,7 +54,8 @@ def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
         "--family",
         action="append",
         metavar="NAME",
-        help="tag family (repeatable; default tag36h11)",
+        help="tag family (repeatable; default tag36h11), or a custom ArUco dictionary file "
+        "as OpenCV writes it (tutorial_dict.yml; with --backend aruco)",
     )
     parser.add_argument("--backend", choices=("apriltag", "aruco"), default="apriltag")
     parser.add_argument(
@@ -88,6 +90,13 @@ def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
     parser.add_argument("--force", action="store_true", help="overwrite existing output")
+
+
+def _family(value: str) -> str | Family:
+    """A family name, or the family of a dictionary file (by its suffix)."""
+    if Path(value).suffix.lower() in DICTIONARY_SUFFIXES:
+        return Family.from_dictionary_file(value)
+    return value
 
 
 def _read_sizes(path: str) -> dict[Any, float]:
@@ -148,7 +157,7 @@ def detector_config(args: argparse.Namespace) -> DetectorConfig:
     # A layout's tags have their sizes; a sizes file may still override them.
     sizes: dict[Any, float] = {t.key: t.size for t in layout} if layout is not None else {}
     sizes.update(_read_sizes(args.sizes) if args.sizes else {})
-    families = tuple(args.family or ())
+    families = tuple(_family(value) for value in args.family or ())
     if layout is not None and not families:
         families = tuple(sorted({tag.family for tag in layout}))
     return DetectorConfig(

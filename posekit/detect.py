@@ -13,7 +13,7 @@ from posekit.backends.aruco import ArucoBackend
 from posekit.camera import Camera, check_hfov
 from posekit.detection import Backend, Detection
 from posekit.errors import InvalidInputError
-from posekit.families import get_family
+from posekit.families import Family, get_family
 from posekit.image import GrayImage, to_gray
 from posekit.pose import estimate_pose
 from posekit.refine import refine_quads_many
@@ -50,8 +50,9 @@ class Detector:
 
     Parameters
     ----------
-    families : sequence of str
-        Family names (``docs/conventions.md``); several are searched in one call.
+    families : sequence of str or Family
+        Family names (``docs/conventions.md``), or :class:`Family` objects such as a custom
+        dictionary's (``Family.from_dictionary_file``); several are searched in one call.
     backend : {"apriltag", "aruco"}
     camera : Camera, optional
         With ``tag_size`` (or ``tag_sizes``), each detection gets a ``pose``. Images must have
@@ -75,7 +76,7 @@ class Detector:
 
     def __init__(
         self,
-        families: Sequence[str] = ("tag36h11",),
+        families: Sequence[str | Family] = ("tag36h11",),
         *,
         backend: str = "apriltag",
         camera: Camera | None = None,
@@ -85,7 +86,7 @@ class Detector:
         refine: bool = True,
         **options: Any,
     ) -> None:
-        if isinstance(families, str):
+        if isinstance(families, (str, Family)):
             families = (families,)
         if not families:
             raise InvalidInputError("Expected at least one family, got none.")
@@ -98,8 +99,9 @@ class Detector:
             raise InvalidInputError("Expected a camera or a field of view, got both.")
         self.hfov_deg = None if hfov_deg is None else check_hfov(hfov_deg)
         self._fov_cameras: dict[tuple[int, int], Camera] = {}
-        self.families = tuple(get_family(f).name for f in families)
-        self._cells = {f: get_family(f).width_at_border for f in self.families}
+        resolved = {family.name: family for family in map(get_family, families)}
+        self.families = tuple(resolved)
+        self._cells = {name: family.width_at_border for name, family in resolved.items()}
         self.backend_name = backend
         self.camera = camera
         self.tag_size = None if tag_size is None else check_positive(tag_size, "tag_size")
@@ -108,7 +110,7 @@ class Detector:
             self.tag_sizes[key] = check_positive(value, f"tag_sizes[{key!r}]")
         self.refine = bool(refine)
         try:
-            self._backend = BACKENDS[backend](self.families, **options)
+            self._backend = BACKENDS[backend](tuple(resolved.values()), **options)
         except TypeError as exc:
             raise InvalidInputError(f"Unknown option for the {backend} backend: {exc}") from exc
 
@@ -209,7 +211,7 @@ _CACHE_LOCK = threading.Lock()
 def detect(
     image: Any,
     *,
-    families: Sequence[str] = ("tag36h11",),
+    families: Sequence[str | Family] = ("tag36h11",),
     backend: str = "apriltag",
     camera: Camera | None = None,
     tag_size: float | None = None,
@@ -228,7 +230,7 @@ def detect(
     >>> posekit.detect(np.zeros((48, 64), np.uint8))
     []
     """
-    if isinstance(families, str):
+    if isinstance(families, (str, Family)):
         families = (families,)
     _check_camera(camera)  # before the key: a wrong type must not share a camera-less entry
     try:

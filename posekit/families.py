@@ -15,7 +15,10 @@ import numpy as np
 
 from posekit.errors import InvalidInputError, PosekitError
 
-__all__ = ["FAMILIES", "Family", "get_family", "opencv_dictionary", "register_dictionary_file"]
+__all__ = ["FAMILIES", "Family", "get_family", "opencv_dictionary"]
+
+#: Suffixes of the files ``Family.from_dictionary_file`` reads (OpenCV's FileStorage formats).
+DICTIONARY_SUFFIXES = (".yml", ".yaml", ".json", ".xml")
 
 
 @dataclass(frozen=True)
@@ -46,6 +49,10 @@ class Family:
     min_margin : float
         The apriltag backend's default floor on the decision margin (ghost tags decode with
         small margins). ``docs/conventions.md`` gives the measurements behind both.
+    dictionary : tuple of (bytes, int) or None
+        A custom OpenCV dictionary carried by the family itself (:meth:`from_dictionary_file`):
+        its ``bytesList`` as bytes and its ``maxCorrectionBits``. Carried, not registered, so
+        that a family travels with the detector's configuration into worker processes.
     """
 
     name: str
@@ -57,6 +64,54 @@ class Family:
     opencv_turns: int = 0
     max_hamming: int = 2
     min_margin: float = 0.0
+    dictionary: tuple[bytes, int] | None = None
+
+    @classmethod
+    def from_dictionary_file(cls, path: str | Path, name: str | None = None) -> Family:
+        """A custom ArUco dictionary from a file OpenCV writes (``Dictionary.writeDictionary``,
+        the tutorials' ``tutorial_dict.yml``: ``nmarkers``, ``markersize``, ``marker_<i>``
+        bit strings, optional ``maxCorrectionBits``), read by OpenCV's own
+        ``Dictionary.readDictionary``. The family is named ``name`` or the file's stem; its
+        ids are the marker indices. Pass it wherever a family name goes
+        (``Detector(families=[family])``); nothing is registered globally.
+        """
+        file = Path(path)
+        if not file.is_file():
+            raise InvalidInputError(f"{file}: no such dictionary file.")
+        try:
+            storage = cv2.FileStorage(str(file), cv2.FILE_STORAGE_READ)
+        except (cv2.error, SystemError) as exc:  # SystemError: FileStorage's parsers raising
+            raise PosekitError(f"{file}: not a readable OpenCV dictionary file.") from exc
+        try:
+            if not storage.isOpened():
+                raise PosekitError(f"{file}: not a readable OpenCV dictionary file.")
+            node = storage.getNode("nmarkers")
+            count = -1 if node.empty() else int(node.real())
+            dictionary = cv2.aruco.Dictionary()
+            if count < 0 or not dictionary.readDictionary(storage.root()):
+                raise PosekitError(
+                    f"{file}: expected an OpenCV dictionary (keys nmarkers, markersize, "
+                    "marker_0, ...), got none."
+                )
+        except (cv2.error, SystemError) as exc:
+            raise PosekitError(f"{file}: not a valid OpenCV dictionary.") from exc
+        finally:
+            storage.release()
+        size = int(dictionary.markerSize)
+        markers = np.asarray(dictionary.bytesList, dtype=np.uint8)
+        if size <= 0 or markers.ndim != 3 or len(markers) != count or count == 0:
+            raise PosekitError(
+                f"{file}: expected nmarkers = {count} markers of markersize bits, "
+                f"got {0 if markers.ndim != 3 else len(markers)} of size {size}."
+            )
+        return cls(
+            name or file.stem,
+            None,
+            None,
+            size + 2,
+            size + 4,
+            dictionary=(markers.tobytes(), int(dictionary.maxCorrectionBits)),
+        )
 
     @property
     def data_bits(self) -> int:
@@ -123,8 +178,11 @@ _BY_LOWER = {name.lower(): name for name in FAMILIES} | {
 }
 
 
-def get_family(name: str) -> Family:
-    """Look a family up by posekit's name or a common alias (case-insensitive)."""
+def get_family(name: str | Family) -> Family:
+    """Look a family up by posekit's name or a common alias (case-insensitive); a
+    :class:`Family` (such as a custom dictionary's) is returned as it is."""
+    if isinstance(name, Family):
+        return name
     key = _BY_LOWER.get(str(name).lower())
     if key is None:
         raise InvalidInputError(
@@ -133,53 +191,15 @@ def get_family(name: str) -> Family:
     return FAMILIES[key]
 
 
-#: Custom OpenCV dictionaries registered from files, by family name.
-_CUSTOM: dict[str, Any] = {}
-
-
 def opencv_dictionary(family: Family) -> Any:
     """The ``cv2.aruco.Dictionary`` of a family OpenCV decodes."""
-    if family.name in _CUSTOM:
-        return _CUSTOM[family.name]
+    if family.dictionary is not None:
+        data, correction = family.dictionary
+        size = family.data_bits
+        markers = np.frombuffer(data, dtype=np.uint8).reshape(-1, (size * size + 7) // 8, 4)
+        return cv2.aruco.Dictionary(markers, size, correction)
     if family.opencv is None:
         raise InvalidInputError(
             f"Expected a family OpenCV decodes, got {family.name!r}; use backend='apriltag'."
         )
     return cv2.aruco.getPredefinedDictionary(family.opencv)
-
-
-def register_dictionary_file(path: str | Path, name: str | None = None) -> Family:
-    """Register a custom ArUco dictionary from OpenCV's YAML format and return its family.
-
-    The file has ``nmarkers``, ``markersize`` and ``marker_<i>`` bit strings (row-major,
-    1 = white), as written by OpenCV's tutorials (``tutorial_dict.yml``). The family's name is
-    ``name`` or the file's stem; its ids are the marker indices.
-    """
-    file = Path(path)
-    fs = cv2.FileStorage(str(file), cv2.FILE_STORAGE_READ)
-    try:
-        if not fs.isOpened():
-            raise PosekitError(f"{file}: not a readable OpenCV dictionary file.")
-        count = int(fs.getNode("nmarkers").real())
-        size = int(fs.getNode("markersize").real())
-        if count <= 0 or size <= 0:
-            raise PosekitError(
-                f"{file}: expected positive nmarkers and markersize, got {count} and {size}."
-            )
-        rows = []
-        for i in range(count):
-            bits = fs.getNode(f"marker_{i}").string()
-            if len(bits) != size * size or set(bits) - {"0", "1"}:
-                raise PosekitError(
-                    f"{file}: key 'marker_{i}': expected {size * size} bits of 0/1, got {bits!r}."
-                )
-            grid = np.array([int(b) for b in bits], dtype=np.uint8).reshape(size, size)
-            rows.append(cv2.aruco.Dictionary.getByteListFromBits(grid))
-    finally:
-        fs.release()
-    dictionary = cv2.aruco.Dictionary(np.concatenate(rows), size, 0)
-    family = Family(name or file.stem, None, None, size + 2, size + 4)
-    FAMILIES[family.name] = family
-    _BY_LOWER[family.name.lower()] = family.name
-    _CUSTOM[family.name] = dictionary
-    return family

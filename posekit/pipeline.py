@@ -21,6 +21,7 @@ from posekit.detect import Detector, Found
 from posekit.detection import Detection
 from posekit.draw import annotate
 from posekit.errors import PosekitError
+from posekit.families import Family
 from posekit.image import load_image
 from posekit.inputs import Unit
 from posekit.layout import Body, Layout
@@ -43,7 +44,7 @@ class DetectorConfig:
     (``locate_camera``) and a record per seen layout body.
     """
 
-    families: tuple[str, ...] = ("tag36h11",)
+    families: tuple[str | Family, ...] = ("tag36h11",)
     backend: str = "apriltag"
     camera: Camera | None = None
     hfov_deg: float | None = None

@@ -12,7 +12,7 @@ import yaml
 
 import posekit
 from posekit.backends.apriltag import APRILTAG_PIXEL_OFFSET
-from posekit.families import register_dictionary_file
+from posekit.families import Family
 
 pytestmark = pytest.mark.realdata
 
@@ -68,7 +68,7 @@ def test_opencv_gold_corners(realdata: Path, image: str) -> None:
     folder = realdata / "opencv-contrib-aruco"
     gold = json.loads((folder / "gold_corners.json").read_text())["images"][image]
     if gold["dictionary"].endswith(".yml"):
-        family = register_dictionary_file(folder / gold["dictionary"], "tutorial_dict").name
+        family: str | Family = Family.from_dictionary_file(folder / gold["dictionary"])
     else:
         family = gold["dictionary"]
     found = {

@@ -18,7 +18,7 @@ import numpy as np
 
 from posekit.detection import Detection, quad_center
 from posekit.errors import InvalidInputError
-from posekit.families import get_family
+from posekit.families import Family, get_family
 from posekit.image import GrayImage
 from posekit.validation import check_int, check_number
 
@@ -54,7 +54,7 @@ class AprilTagBackend:
 
     def __init__(
         self,
-        families: Sequence[str] = ("tag36h11",),
+        families: Sequence[str | Family] = ("tag36h11",),
         *,
         decimate: float = 2.0,
         blur: float = 0.0,
@@ -63,7 +63,8 @@ class AprilTagBackend:
         max_hamming: int | None = None,
         min_margin: float | None = None,
     ) -> None:
-        self.families = tuple(get_family(f).name for f in families)
+        resolved = {family.name: family for family in map(get_family, families)}
+        self.families = tuple(resolved)
         decimate = check_number(decimate, "decimate", 1.0)
         if decimate != 1.5 and not decimate.is_integer():
             # The library decimates by floor(decimate) (1.5 has its own filter) but scales
@@ -74,8 +75,8 @@ class AprilTagBackend:
                 f"finds no tags at other factors), got {decimate:g}."
             )
         blur = check_number(blur, "blur", -math.inf)
-        for name in self.families:
-            if get_family(name).apriltag is None:
+        for name, family in resolved.items():
+            if family.apriltag is None:
                 raise InvalidInputError(
                     f"Expected a family the apriltag backend decodes, got {name!r}; "
                     "use backend='aruco' for OpenCV's dictionaries."
@@ -88,12 +89,13 @@ class AprilTagBackend:
         #: given (docs/conventions.md, "Ghost tags").
         self.acceptance = {
             name: (
-                get_family(name).max_hamming if max_hamming is None else int(max_hamming),
-                get_family(name).min_margin if min_margin is None else min_margin,
+                family.max_hamming if max_hamming is None else int(max_hamming),
+                family.min_margin if min_margin is None else min_margin,
             )
-            for name in self.families
+            for name, family in resolved.items()
         }
         self.decimate = decimate
+        self._library_names = {name: family.apriltag for name, family in resolved.items()}
         self._settings = {
             "threads": check_int(threads, "threads", 1),
             "blur": blur,
@@ -111,7 +113,7 @@ class AprilTagBackend:
         for name in self.families:
             try:
                 detector = apriltag.apriltag(
-                    get_family(name).apriltag,
+                    self._library_names[name],
                     decimate=decimate,
                     maxhamming=self.acceptance[name][0],
                     **self._settings,

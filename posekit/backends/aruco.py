@@ -18,7 +18,7 @@ import numpy as np
 
 from posekit.detection import Detection, quad_center
 from posekit.errors import InvalidInputError
-from posekit.families import get_family, opencv_dictionary
+from posekit.families import Family, get_family, opencv_dictionary
 from posekit.image import GrayImage
 
 __all__ = ["ArucoBackend"]
@@ -42,12 +42,13 @@ class ArucoBackend:
 
     def __init__(
         self,
-        families: Sequence[str] = ("tag36h11",),
+        families: Sequence[str | Family] = ("tag36h11",),
         *,
         corner_refinement: str = "subpix",
         parameters: dict[str, Any] | None = None,
     ) -> None:
-        self.families = tuple(get_family(f).name for f in families)
+        resolved = {family.name: family for family in map(get_family, families)}
+        self.families = tuple(resolved)
         if corner_refinement not in _REFINEMENT:
             raise InvalidInputError(
                 f"Expected corner_refinement in {sorted(_REFINEMENT)}, got {corner_refinement!r}."
@@ -61,8 +62,7 @@ class ArucoBackend:
                 )
             setattr(params, key, value)
         self._detectors: list[tuple[str, int, Any]] = []
-        for name in self.families:
-            family = get_family(name)
+        for name, family in resolved.items():
             dictionary = opencv_dictionary(family)
             self._detectors.append(
                 (name, family.opencv_turns, cv2.aruco.ArucoDetector(dictionary, params))
