@@ -9,7 +9,7 @@ from typing import Any
 from posekit.batch import DetectorConfig, warn_stderr
 from posekit.camera import Camera
 from posekit.camera_files import load_tree
-from posekit.errors import InvalidInputError, PosekitError
+from posekit.errors import InvalidInputError, UsageError
 from posekit.families import DICTIONARY_SUFFIXES, Family
 from posekit.layout import Layout
 from posekit.validation import check_positive
@@ -18,10 +18,6 @@ CAMERA_HELP = (
     "calibration file (docs/cameras.md: OpenCV YAML/XML/JSON and its calibration sample, ROS "
     "camera_info, Kalibr, PhotonVision, ViSP, ...); FILE#NAME picks one camera of several"
 )
-
-
-class UsageError(PosekitError):
-    """A mistake in the command line: exit status 2."""
 
 
 def add_detector_arguments(parser: argparse.ArgumentParser) -> None:

@@ -20,6 +20,7 @@ import numpy.typing as npt
 
 from data_synth.spec import SceneSpec, TagSpec
 from posekit.camera import Camera
+from posekit.errors import InvalidInputError
 from posekit.families import get_family
 from posekit.orientation import Orientation
 
@@ -64,7 +65,7 @@ class TagTruth:
 def _marker_cells_cached(family_name: str, marker_id: int) -> bytes:
     family = get_family(family_name)
     if family.opencv is None:
-        raise ValueError(
+        raise InvalidInputError(
             f"Expected a family with OpenCV marker images to render, got {family_name!r}."
         )
     dictionary = cv2.aruco.getPredefinedDictionary(family.opencv)

@@ -6,9 +6,15 @@ See ``docs/conventions.md`` for every frame, order and unit.
 from posekit.camera import Camera
 from posekit.detect import Detector, detect
 from posekit.detection import Detection
-from posekit.errors import CameraFileError, ImageError, InvalidInputError, PosekitError
+from posekit.errors import (
+    CameraFileError,
+    ImageError,
+    InvalidInputError,
+    LayoutError,
+    PosekitError,
+)
 from posekit.families import FAMILIES, Family, get_family
-from posekit.layout import Body, Layout, LayoutError, LayoutTag
+from posekit.layout import Body, Layout, LayoutTag
 from posekit.locate import CameraLocation, body_orientation, locate_camera
 from posekit.orientation import Orientation, angle_between, mixed_product
 from posekit.pose import PoseSolution, TagPose, estimate_pose

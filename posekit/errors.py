@@ -12,9 +12,11 @@ __all__ = [
     "CameraFileError",
     "ImageError",
     "InvalidInputError",
+    "LayoutError",
     "OutputError",
     "OutputExistsError",
     "PosekitError",
+    "UsageError",
 ]
 
 
@@ -39,6 +41,15 @@ class CameraFileError(PosekitError, ValueError):
 
 class ImageError(PosekitError, ValueError):
     """An image is missing, unreadable, corrupt, empty or of an unsupported type."""
+
+
+class LayoutError(PosekitError, ValueError):
+    """A layout file or mapping that cannot be used; the message names the file and tag."""
+
+
+class UsageError(PosekitError):
+    """A mistake in how posekit was called (a command line, a file of options): the CLI prints
+    it in one line and exits with status 2."""
 
 
 class OutputError(PosekitError):

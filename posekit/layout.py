@@ -16,14 +16,14 @@ from typing import Any
 import cv2
 import numpy as np
 
-from posekit.errors import InvalidInputError, PosekitError
+from posekit.errors import InvalidInputError, LayoutError
 from posekit.families import get_family, opencv_dictionary
 from posekit.orientation import Orientation
 from posekit.pose import tag_object_points
 from posekit.transform import Transform
 from posekit.validation import FloatArray
 
-__all__ = ["Body", "Layout", "LayoutError", "LayoutTag"]
+__all__ = ["Body", "Layout", "LayoutTag"]
 
 TagKey = tuple[str, int]
 
@@ -32,10 +32,6 @@ WPILIB_FAMILY = "tag36h11"
 WPILIB_TAG_SIZE = 0.1651
 #: Columns: posekit's tag axes (right, up, out) in a WPILib tag pose (X out, Y right, Z up).
 _WPILIB = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-
-
-class LayoutError(PosekitError, ValueError):
-    """A layout file or mapping that cannot be used; the message names the file and tag."""
 
 
 @dataclass(frozen=True, eq=False)

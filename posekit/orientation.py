@@ -32,18 +32,16 @@ from scipy.spatial.transform import Rotation
 
 from posekit.errors import InvalidInputError
 from posekit.validation import (
+    MATRIX_TOLERANCE,
     FloatArray,
     as_float_array,
     check_finite,
+    check_rotation,
     check_trailing_shape,
     where_text,
 )
 
 __all__ = ["MATRIX_TOLERANCE", "Orientation", "angle_between", "mixed_product"]
-
-#: Largest deviation from orthonormality (max-abs of ``R^T R - I``) and from ``det R = 1``
-#: that :meth:`Orientation.from_matrix` accepts.
-MATRIX_TOLERANCE = 1e-6
 
 #: ``|S_yz| <= PARALLEL_TOLERANCE * |S|`` means the side point does not fix the roll.
 PARALLEL_TOLERANCE = 1e-9
@@ -296,27 +294,6 @@ def _abdfgh_from_matrix(matrix: FloatArray) -> FloatArray:
     return _frame_from_points(matrix[..., :, 0], matrix[..., :, 1])
 
 
-def _check_rotation_matrix(matrix: FloatArray, name: str) -> FloatArray:
-    check_trailing_shape(matrix, name, (3, 3))
-    check_finite(matrix, name, 2)
-    gram = np.matmul(np.swapaxes(matrix, -1, -2), matrix)
-    off = np.abs(gram - np.eye(3)).max(axis=(-2, -1))
-    bad = off > MATRIX_TOLERANCE
-    if bad.any():
-        raise InvalidInputError(
-            f"Expected {name} to be orthonormal within {MATRIX_TOLERANCE:g}, got "
-            f"max |R^T R - I| = {off[bad].flat[0]:.3g}{where_text(np.asarray(bad))}."
-        )
-    det = np.linalg.det(matrix)
-    bad = np.abs(det - 1.0) > MATRIX_TOLERANCE
-    if bad.any():
-        raise InvalidInputError(
-            f"Expected {name} to have determinant 1 (a rotation, not a reflection), got "
-            f"{det[bad].flat[0]:.6g}{where_text(np.asarray(bad))}."
-        )
-    return matrix
-
-
 def _check_vectors(value: npt.ArrayLike, name: str, size: int) -> FloatArray:
     return check_finite(check_trailing_shape(as_float_array(value, name), name, (size,)), name, 1)
 
@@ -460,7 +437,7 @@ class Orientation:
             If a matrix is not orthonormal within :data:`MATRIX_TOLERANCE` or has
             ``det != 1``; the message names the first offending index.
         """
-        arr = _check_rotation_matrix(as_float_array(matrix, "matrix"), "matrix")
+        arr = check_rotation(as_float_array(matrix, "matrix"), "matrix")
         return cls(_abdfgh_from_matrix(arr), _private=True)
 
     @classmethod

@@ -11,6 +11,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from posekit.detection import Detection
+from posekit.errors import InvalidInputError
 from posekit.layout import Body
 from posekit.locate import CameraLocation
 from posekit.orientation import Orientation
@@ -190,7 +191,7 @@ class RecordWriter:
 
     def __init__(self, stream: TextIO, fmt: str = "jsonl") -> None:
         if fmt not in ("jsonl", "csv"):
-            raise ValueError(f"Expected format 'jsonl' or 'csv', got {fmt!r}.")
+            raise InvalidInputError(f"Expected format 'jsonl' or 'csv', got {fmt!r}.")
         self.stream = stream
         self.format = fmt
         self.count = 0

@@ -9,7 +9,14 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from posekit.validation import FloatArray, as_float_array, check_trailing_shape
+from posekit.errors import InvalidInputError
+from posekit.validation import (
+    FloatArray,
+    as_float_array,
+    check_finite,
+    check_rotation,
+    check_trailing_shape,
+)
 
 __all__ = ["Transform"]
 
@@ -21,6 +28,8 @@ class Transform:
     Attributes
     ----------
     R : ndarray, shape (3, 3)
+        A rotation: orthonormal and of determinant 1 within ``MATRIX_TOLERANCE`` (1e-6), or
+        :class:`~posekit.InvalidInputError` is raised.
     t : ndarray, shape (3,)
     """
 
@@ -28,32 +37,46 @@ class Transform:
     t: FloatArray
 
     def __post_init__(self) -> None:
-        R = np.array(self.R, dtype=np.float64).reshape(3, 3)
-        t = np.array(self.t, dtype=np.float64).reshape(3)
+        R = check_rotation(np.array(as_float_array(self.R, "R")), "R")
+        t = check_trailing_shape(np.array(as_float_array(self.t, "t")), "t", (3,))
+        if R.ndim != 2 or t.ndim != 1:
+            raise InvalidInputError(
+                f"Expected one rotation (3, 3) and one translation (3,), got {R.shape} and "
+                f"{t.shape}."
+            )
+        check_finite(t, "t", 1)
         R.setflags(write=False)
         t.setflags(write=False)
         object.__setattr__(self, "R", R)
         object.__setattr__(self, "t", t)
 
     @classmethod
-    def from_rvec_tvec(cls, rvec: npt.ArrayLike, tvec: npt.ArrayLike) -> Transform:
-        """From OpenCV's rotation vector and translation (``solvePnP``'s output)."""
-        matrix, _ = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))
-        R = np.asarray(matrix, dtype=np.float64)
-        t = np.array(tvec, dtype=np.float64).reshape(3)
+    def _of(cls, R: FloatArray, t: FloatArray) -> Transform:
+        """From arrays known to be a rotation and a translation (products and inverses of
+        checked transforms): no second check, no copy."""
         R.setflags(write=False)
         t.setflags(write=False)
-        out = object.__new__(cls)  # both arrays are new and ours: no second copy
+        out = object.__new__(cls)
         object.__setattr__(out, "R", R)
         object.__setattr__(out, "t", t)
         return out
+
+    @classmethod
+    def from_rvec_tvec(cls, rvec: npt.ArrayLike, tvec: npt.ArrayLike) -> Transform:
+        """From OpenCV's rotation vector and translation (``solvePnP``'s output)."""
+        r = check_trailing_shape(as_float_array(rvec, "rvec").reshape(-1), "rvec", (3,))
+        t = check_trailing_shape(np.array(as_float_array(tvec, "tvec")).reshape(-1), "tvec", (3,))
+        check_finite(r, "rvec", 1)
+        check_finite(t, "tvec", 1)
+        matrix, _ = cv2.Rodrigues(r.reshape(3, 1))
+        return cls._of(np.asarray(matrix, dtype=np.float64), t)
 
     @classmethod
     def from_matrix(cls, matrix: npt.ArrayLike) -> Transform:
         """From a 4x4 homogeneous matrix."""
         m = np.asarray(matrix, dtype=np.float64)
         if m.shape != (4, 4):
-            raise ValueError(f"Expected matrix to have shape (4, 4), got {m.shape}.")
+            raise InvalidInputError(f"Expected matrix to have shape (4, 4), got {m.shape}.")
         return cls(m[:3, :3], m[:3, 3])
 
     @classmethod
@@ -62,13 +85,13 @@ class Transform:
 
     def inv(self) -> Transform:
         """The inverse: ``tag2cam.inv()`` is ``cam2tag``."""
-        return Transform(self.R.T, -self.R.T @ self.t)
+        return Transform._of(self.R.T.copy(), -self.R.T @ self.t)
 
     def __mul__(self, other: Transform) -> Transform:
         """Composition: ``b2c * a2b`` is ``a2c`` (the right operand applies first)."""
         if not isinstance(other, Transform):
             return NotImplemented
-        return Transform(self.R @ other.R, self.R @ other.t + self.t)
+        return Transform._of(self.R @ other.R, self.R @ other.t + self.t)
 
     def apply(self, points: npt.ArrayLike) -> FloatArray:
         """Map points ``(..., 3)`` from the source frame to the target frame."""

@@ -107,3 +107,30 @@ def check_int(value: Any, name: str, low: int, high: int | None = None) -> int:
         wanted = f">= {low}" if high is None else f"in {low}..{high}"
         raise InvalidInputError(f"Expected {name} to be an integer {wanted}, got {value!r}.")
     return int(value)
+
+
+#: Largest deviation from orthonormality (max-abs of ``R^T R - I``) and from ``det R = 1``
+#: that a rotation matrix may have (``Orientation.from_matrix``, ``Transform``).
+MATRIX_TOLERANCE = 1e-6
+
+
+def check_rotation(matrix: FloatArray, name: str) -> FloatArray:
+    """Check that ``matrix`` (``(..., 3, 3)``) holds finite rotation matrices."""
+    check_trailing_shape(matrix, name, (3, 3))
+    check_finite(matrix, name, 2)
+    gram = np.matmul(np.swapaxes(matrix, -1, -2), matrix)
+    off = np.abs(gram - np.eye(3)).max(axis=(-2, -1))
+    bad = off > MATRIX_TOLERANCE
+    if bad.any():
+        raise InvalidInputError(
+            f"Expected {name} to be orthonormal within {MATRIX_TOLERANCE:g}, got "
+            f"max |R^T R - I| = {off[bad].flat[0]:.3g}{where_text(np.asarray(bad))}."
+        )
+    det = np.linalg.det(matrix)
+    bad = np.abs(det - 1.0) > MATRIX_TOLERANCE
+    if bad.any():
+        raise InvalidInputError(
+            f"Expected {name} to have determinant 1 (a rotation, not a reflection), got "
+            f"{det[bad].flat[0]:.6g}{where_text(np.asarray(bad))}."
+        )
+    return matrix

@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+import posekit
 from data_synth.render import TagTruth, render_scene
 from data_synth.spec import CameraSpec, SceneSpec, TagSpec, as_mat3, as_vec3
+from posekit import Layout, Transform
 
 REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
 
@@ -60,3 +62,62 @@ def scene(
     )
     image, truth = render_scene(spec)
     return spec, image, truth
+
+
+CAMERA = CameraSpec(900.0, 900.0, 639.5, 359.5)
+#: The camera 2.2 m from a wall (the world's z = 0 plane, z out of it), looking into it.
+CAM2WORLD = Transform(
+    np.diag([1.0, -1.0, -1.0]) @ Rotation.from_euler("xyz", [12, -9, 4], degrees=True).as_matrix(),
+    [0.25, 0.1, 2.2],
+)
+
+
+def board(ids: range = range(6), spacing: float = 0.3, size: float = 0.16) -> Layout:
+    """Tags in a 3 x 2 grid on the wall, upright (tag frame = world frame)."""
+    tags = []
+    for n, i in enumerate(ids):
+        x, y = (n % 3 - 1) * spacing, (n // 3 - 0.5) * spacing
+        tags.append(
+            {"id": i, "center": [x, y, 0.0], "nose": [x + 0.1, y, 0.0], "side": [x, y + 0.1, 0.0]}
+        )
+    return Layout.from_dict({"family": "tag36h11", "size": size, "tags": tags})
+
+
+def render_layout(
+    layout: Layout,
+    cam2world: Transform = CAM2WORLD,
+    seed: int = 1,
+    moved: dict[int, np.ndarray] | None = None,
+) -> tuple[np.ndarray, posekit.Camera]:
+    world2cam = cam2world.inv()
+    specs = []
+    for tag in layout:
+        tag2world = tag.tag2world
+        if moved and tag.id in moved:
+            tag2world = Transform(tag2world.R, tag2world.t + moved[tag.id])
+        tag2cam = world2cam * tag2world
+        specs.append(TagSpec(tag.family, tag.id, tag.size, as_mat3(tag2cam.R), as_vec3(tag2cam.t)))
+    spec = SceneSpec(1280, 720, CAMERA, tuple(specs), seed=seed, blur_sigma=0.8, noise_sigma=3.0)
+    image, _ = render_scene(spec)
+    return image, spec.camera_model()
+
+
+#: Three tags on one rigid body, 0.5 m apart (body frame, metres).
+ON_BODY = {0: [0.0, 0.0, 0.0], 1: [0.5, 0.0, 0.0], 2: [0.0, 0.5, 0.0]}
+
+
+def body_scene(
+    R_euler: tuple[float, float, float], seed: int
+) -> tuple[Transform, list[posekit.Detection], posekit.Camera]:
+    body2cam = Transform(
+        np.diag([1.0, -1.0, -1.0]) @ Rotation.from_euler("xyz", R_euler, degrees=True).as_matrix(),
+        [0.1, 0.05, 3.0],
+    )
+    specs = []
+    for i, point in ON_BODY.items():
+        tag2cam = body2cam * Transform(np.eye(3), np.array(point) - [0.25, 0.25, 0.0])
+        specs.append(TagSpec("tag36h11", i, 0.16, as_mat3(tag2cam.R), as_vec3(tag2cam.t)))
+    spec = SceneSpec(1280, 720, CAMERA, tuple(specs), seed=seed, blur_sigma=0.8, noise_sigma=3.0)
+    image, _ = render_scene(spec)
+    camera = spec.camera_model()
+    return body2cam, posekit.detect(image, camera=camera, tag_size=0.16), camera

@@ -365,7 +365,8 @@ FUZZ = settings(
 
 
 def _read_everything(path: Path) -> None:
-    from posekit_cli.common import UsageError, _read_sizes
+    from posekit.errors import UsageError
+    from posekit_cli.common import _read_sizes
 
     for read, error in ((Camera.from_file, CameraFileError), (Layout.from_file, LayoutError)):
         with contextlib.suppress(error):

@@ -20,7 +20,16 @@ from data_synth.dataset import read_truth, write_dataset
 from data_synth.render import render_scene
 from posekit.draw import axis_endpoints
 from posekit.records import CSV_COLUMNS, SCHEMA, read_jsonl
-from tests.conftest import scene, tag_spec
+from tests.conftest import (
+    CAM2WORLD,
+    CAMERA,
+    ON_BODY,
+    board,
+    body_scene,
+    render_layout,
+    scene,
+    tag_spec,
+)
 
 COMMANDS = ("detect", "annotate", "synth", "eval", "demo")
 
@@ -414,10 +423,9 @@ def test_render_helper_is_deterministic() -> None:
 
 
 def test_layout_adds_one_camera_record_per_image_and_world_axes(tmp_path: Path) -> None:
-    from tests.test_locate import CAM2WORLD, board, render
 
     layout = board()
-    image, camera = render(layout)
+    image, camera = render_layout(layout)
     cv2.imwrite(str(tmp_path / "wall.png"), image)
     camera.to_file(tmp_path / "camera.yaml")
     (tmp_path / "layout.json").write_text(json.dumps(layout.as_dict()))
@@ -456,9 +464,8 @@ def test_layout_bodies_add_one_body_record_per_image(tmp_path: Path) -> None:
     body's orientation, as body_orientation gives it."""
     from data_synth.render import render_scene
     from data_synth.spec import SceneSpec, TagSpec, as_mat3, as_vec3
-    from tests.test_locate import CAMERA, ON_BODY, _body_scene
 
-    body2cam, _, camera = _body_scene((20.0, 25.0, 10.0), 4)
+    body2cam, _, camera = body_scene((20.0, 25.0, 10.0), 4)
     specs = []
     for i, point in ON_BODY.items():
         tag2cam = body2cam * posekit.Transform(np.eye(3), np.array(point) - [0.25, 0.25, 0.0])

@@ -256,13 +256,18 @@ def test_pnp_agreement_on_many_rendered_tags_both_backends() -> None:
     from data_synth.presets import make_scenes
     from data_synth.render import render_scene
 
+    checked = {"apriltag": 0, "aruco": 0}
+    tags = 0
     for spec in make_scenes("standard", 6, seed=42):
-        image, _ = render_scene(spec)
+        image, truth = render_scene(spec)
+        tags += len(truth)
         camera = spec.camera_model()
-        for backend in ("apriltag", "aruco"):
+        for backend in checked:
             for det in posekit.detect(image, backend=backend, camera=camera, tag_size=0.16):
                 assert det.pose is not None
                 assert det.pose.pnp_agreement_deg < 1e-9
+                checked[backend] += 1
+    assert tags >= 12 and checked == {"apriltag": tags, "aruco": tags}  # every tag, both
 
 
 def test_detection_keeps_its_own_contiguous_corners(one_tag: tuple) -> None:

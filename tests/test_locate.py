@@ -13,46 +13,10 @@ from scipy.spatial.transform import Rotation
 
 import posekit
 from data_synth.render import render_scene
-from data_synth.spec import CameraSpec, SceneSpec, TagSpec, as_mat3, as_vec3
+from data_synth.spec import SceneSpec, TagSpec, as_mat3, as_vec3
 from posekit import Layout, LayoutError, Transform, body_orientation, locate_camera
 from posekit.orientation import angle_between
-
-CAMERA = CameraSpec(900.0, 900.0, 639.5, 359.5)
-#: The camera 2.2 m from a wall (the world's z = 0 plane, z out of it), looking into it.
-CAM2WORLD = Transform(
-    np.diag([1.0, -1.0, -1.0]) @ Rotation.from_euler("xyz", [12, -9, 4], degrees=True).as_matrix(),
-    [0.25, 0.1, 2.2],
-)
-
-
-def board(ids: range = range(6), spacing: float = 0.3, size: float = 0.16) -> Layout:
-    """Tags in a 3 x 2 grid on the wall, upright (tag frame = world frame)."""
-    tags = []
-    for n, i in enumerate(ids):
-        x, y = (n % 3 - 1) * spacing, (n // 3 - 0.5) * spacing
-        tags.append(
-            {"id": i, "center": [x, y, 0.0], "nose": [x + 0.1, y, 0.0], "side": [x, y + 0.1, 0.0]}
-        )
-    return Layout.from_dict({"family": "tag36h11", "size": size, "tags": tags})
-
-
-def render(
-    layout: Layout,
-    cam2world: Transform = CAM2WORLD,
-    seed: int = 1,
-    moved: dict[int, np.ndarray] | None = None,
-) -> tuple[np.ndarray, posekit.Camera]:
-    world2cam = cam2world.inv()
-    specs = []
-    for tag in layout:
-        tag2world = tag.tag2world
-        if moved and tag.id in moved:
-            tag2world = Transform(tag2world.R, tag2world.t + moved[tag.id])
-        tag2cam = world2cam * tag2world
-        specs.append(TagSpec(tag.family, tag.id, tag.size, as_mat3(tag2cam.R), as_vec3(tag2cam.t)))
-    spec = SceneSpec(1280, 720, CAMERA, tuple(specs), seed=seed, blur_sigma=0.8, noise_sigma=3.0)
-    image, _ = render_scene(spec)
-    return image, spec.camera_model()
+from tests.conftest import CAM2WORLD, CAMERA, ON_BODY, board, body_scene, render_layout
 
 
 def test_layout_orientation_forms_give_the_same_pose(tmp_path: Path) -> None:
@@ -140,7 +104,7 @@ def test_unreadable_layout_files(tmp_path: Path) -> None:
 
 def test_joint_pose_from_a_board_beats_every_single_tag() -> None:
     layout = board()
-    image, camera = render(layout)
+    image, camera = render_layout(layout)
     detections = posekit.detect(image, camera=camera, tag_size=0.16)
     located = locate_camera(detections, camera, layout)
     assert sorted(i for _f, i in located.used) == list(range(6)) and located.dropped == ()
@@ -163,7 +127,7 @@ def test_joint_pose_from_a_board_beats_every_single_tag() -> None:
 
 def test_a_moved_tag_is_dropped_and_named() -> None:
     layout = board()
-    image, camera = render(layout, moved={4: np.array([0.0, 0.2, 0.0])}, seed=3)
+    image, camera = render_layout(layout, moved={4: np.array([0.0, 0.2, 0.0])}, seed=3)
     detections = posekit.detect(image, camera=camera, tag_size=0.16)
     located = locate_camera(detections, camera, layout)
     assert located.dropped == (("tag36h11", 4),)
@@ -174,7 +138,7 @@ def test_a_moved_tag_is_dropped_and_named() -> None:
 
 def test_no_layout_tag_seen_is_an_error() -> None:
     layout = board(ids=range(100, 106))
-    image, camera = render(board())
+    image, camera = render_layout(board())
     detections = posekit.detect(image, camera=camera, tag_size=0.16)
     with pytest.raises(posekit.InvalidInputError, match="at least one detection"):
         locate_camera(detections, camera, layout)
@@ -182,24 +146,13 @@ def test_no_layout_tag_seen_is_an_error() -> None:
 
 def test_body_orientation_from_three_tag_positions() -> None:
     """Three tags 0.5 m apart on one rigid body at 3 m; the body's axes from their centres."""
-    body2cam = Transform(
-        np.diag([1.0, -1.0, -1.0])
-        @ Rotation.from_euler("xyz", [20, 25, 10], degrees=True).as_matrix(),
-        [0.1, 0.05, 3.0],
-    )
-    on_body = {0: [0.0, 0.0, 0.0], 1: [0.5, 0.0, 0.0], 2: [0.0, 0.5, 0.0]}
-    specs = []
-    for i, point in on_body.items():
-        tag2cam = body2cam * Transform(np.eye(3), np.array(point) - [0.25, 0.25, 0.0])
-        specs.append(TagSpec("tag36h11", i, 0.16, as_mat3(tag2cam.R), as_vec3(tag2cam.t)))
-    spec = SceneSpec(1280, 720, CAMERA, tuple(specs), seed=4, blur_sigma=0.8, noise_sigma=3.0)
-    image, _ = render_scene(spec)
-    detections = posekit.detect(image, camera=spec.camera_model(), tag_size=0.16)
+    body2cam, detections, _camera = body_scene((20.0, 25.0, 10.0), seed=4)
     orientation = body_orientation(detections, origin=0, nose=1, side=2)
     error = np.degrees(angle_between(orientation.as_matrix(), body2cam.R))
-    assert error < 0.5
+    assert error < 0.2  # measured 0.046 deg
+    # Each tag lies flat on the body, so each single-tag pose is the body's rotation too.
     per_tag = [np.degrees(angle_between(d.pose.tag2cam.R, body2cam.R)) for d in detections]
-    assert len(per_tag) == 3
+    assert len(per_tag) == 3 and max(per_tag) < 0.2  # measured 0.03-0.06 deg
     with pytest.raises(posekit.InvalidInputError, match=r"side \(id 9\)"):
         body_orientation(detections, origin=0, nose=1, side=9)
 
@@ -250,7 +203,7 @@ def test_located_board_pose_agrees_with_opencvs_own_board_solve() -> None:
     board2cam = Transform(
         Rotation.from_euler("xyz", [15, -10, 5], degrees=True).as_matrix(), [-0.2, -0.1, 1.8]
     )
-    image, camera = render(layout, board2cam.inv())
+    image, camera = render_layout(layout, board2cam.inv())
     detections = posekit.detect(
         image, families=("DICT_6X6_250",), backend="aruco", camera=camera, tag_size=0.12
     )
@@ -361,26 +314,6 @@ def test_bodies_declared_in_a_layout() -> None:
             Layout.from_dict({"tags": [], "bodies": bodies}, source="robot.yaml")
 
 
-def _body_scene(
-    R_euler: tuple[float, float, float], seed: int
-) -> tuple[Transform, list[posekit.Detection], posekit.Camera]:
-    body2cam = Transform(
-        np.diag([1.0, -1.0, -1.0]) @ Rotation.from_euler("xyz", R_euler, degrees=True).as_matrix(),
-        [0.1, 0.05, 3.0],
-    )
-    specs = []
-    for i, point in ON_BODY.items():
-        tag2cam = body2cam * Transform(np.eye(3), np.array(point) - [0.25, 0.25, 0.0])
-        specs.append(TagSpec("tag36h11", i, 0.16, as_mat3(tag2cam.R), as_vec3(tag2cam.t)))
-    spec = SceneSpec(1280, 720, CAMERA, tuple(specs), seed=seed, blur_sigma=0.8, noise_sigma=3.0)
-    image, _ = render_scene(spec)
-    camera = spec.camera_model()
-    return body2cam, posekit.detect(image, camera=camera, tag_size=0.16), camera
-
-
-ON_BODY = {0: [0.0, 0.0, 0.0], 1: [0.5, 0.0, 0.0], 2: [0.0, 0.5, 0.0]}
-
-
 def test_body_shape_makes_orientation_from_positions_beat_each_tag() -> None:
     """Ranges are the weak part of tag positions; with the body's declared shape the precise
     directions fix them. Over 8 oblique views at 3 m, the orientation from the fitted
@@ -393,7 +326,7 @@ def test_body_shape_makes_orientation_from_positions_beat_each_tag() -> None:
     shaped, plain, per_tag = [], [], []
     for seed in range(8):
         euler = tuple(rng.uniform(15, 35, 3) * rng.choice([-1, 1], 3))
-        body2cam, dets, camera = _body_scene(euler, seed)
+        body2cam, dets, camera = body_scene(euler, seed)
         assert len(dets) == 3
         for found, orientation in (
             (shaped, body_orientation(dets, body=arm, camera=camera)),
@@ -407,7 +340,7 @@ def test_body_shape_makes_orientation_from_positions_beat_each_tag() -> None:
 
 
 def test_body_shape_needs_a_camera_and_its_points() -> None:
-    _, dets, camera = _body_scene((20.0, 25.0, 10.0), 4)
+    _, dets, camera = body_scene((20.0, 25.0, 10.0), 4)
     with pytest.raises(posekit.InvalidInputError, match="Expected a camera with a body shape"):
         body_orientation(dets, origin=0, nose=1, side=2, points=ON_BODY)
     with pytest.raises(posekit.InvalidInputError, match=r"points for tag ids \[0, 1, 2\]"):
@@ -430,7 +363,7 @@ def test_camera_covariance_is_honest_over_noisy_renders() -> None:
     layout = board()
     errors, sigmas = [], []
     for seed in range(60):
-        image, camera = render(layout, seed=100 + seed)
+        image, camera = render_layout(layout, seed=100 + seed)
         located = locate_camera(posekit.detect(image, camera=camera), camera, layout)
         rot = Rotation.from_matrix(located.cam2world.R @ CAM2WORLD.R.T).as_rotvec()
         errors.append(np.concatenate([rot, located.cam2world.t - CAM2WORLD.t]))
@@ -445,7 +378,7 @@ def test_camera_covariance_is_honest_over_noisy_renders() -> None:
 def test_corner_covariance_matches_the_spread_of_refits() -> None:
     """The corners' covariance propagated from the edge fits against the scatter of the
     fitted corners over 80 noise seeds of one tag: per coordinate within 25 %."""
-    body2cam, _, camera = _body_scene((20.0, 25.0, 10.0), 0)
+    body2cam, _, camera = body_scene((20.0, 25.0, 10.0), 0)
     tag2cam = body2cam * Transform(np.eye(3), [-0.25, -0.25, 0.0])
     corners, predicted = [], []
     for seed in range(80):

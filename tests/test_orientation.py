@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import pickle
+from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from scipy.spatial.transform import Rotation
 
+import posekit
 from posekit import InvalidInputError, Orientation, angle_between, mixed_product
 
 TOL = 1e-12
@@ -40,10 +42,8 @@ def _angle(u: np.ndarray, v: np.ndarray) -> float:
 @settings(max_examples=400, deadline=None)
 @given(nose=vec3, side=vec3)
 def test_from_points_equals_triad_and_zyx(nose: np.ndarray, side: np.ndarray) -> None:
-    if np.linalg.norm(nose) < 1e-3 or np.linalg.norm(side) < 1e-3:
-        return
-    if _angle(nose, side) < 1e-3:
-        return
+    assume(np.linalg.norm(nose) >= 1e-3 and np.linalg.norm(side) >= 1e-3)
+    assume(_angle(nose, side) >= 1e-3)
     o = Orientation.from_points(nose, side)
     R = o.as_matrix()
     assert np.abs(R - triad(nose, side)).max() <= TOL
@@ -75,8 +75,7 @@ def test_near_pole_matches_triad(
     eps: float, alpha: float, up: bool, side: np.ndarray, scale: float
 ) -> None:
     nose = scale * np.array([eps * np.cos(alpha), eps * np.sin(alpha), 1.0 if up else -1.0])
-    if np.hypot(side[0], side[1]) < 1e-3 * max(1.0, abs(side[2])):
-        return
+    assume(np.hypot(side[0], side[1]) >= 1e-3 * max(1.0, abs(side[2])))
     o = Orientation.from_points(nose, side)
     assert np.abs(o.as_matrix() - triad(nose, side)).max() <= TOL
 
@@ -97,12 +96,10 @@ def test_near_parallel_side_matches_triad_to_conditioning(
     nose: np.ndarray, perp: np.ndarray, log_angle: float, along: float
 ) -> None:
     """A side point 1e-6..1e-1 rad off the nose: agreement limited only by conditioning."""
-    if np.linalg.norm(nose) < 1e-3:
-        return
+    assume(np.linalg.norm(nose) >= 1e-3)
     ex = nose / np.linalg.norm(nose)
     across = perp - perp.dot(ex) * ex
-    if np.linalg.norm(across) < 1e-3:
-        return
+    assume(np.linalg.norm(across) >= 1e-3)
     across /= np.linalg.norm(across)
     angle = 10.0**log_angle
     side = (1.0 if along >= 0 else -1.0) * ex * max(abs(along), 1e-3)
@@ -143,7 +140,7 @@ def test_round_trips_are_exact(seed: int) -> None:
     }
     for name, other in paths.items():
         assert np.abs(other.as_matrix() - R).max() <= TOL, name
-        assert np.abs(other.abdfgh - o.abdfgh).max() <= 1e-9 or name != "abdfgh"
+        assert np.abs(other.abdfgh - o.abdfgh).max() <= 1e-9, name
 
 
 def test_round_trips_at_the_pole_compare_matrices() -> None:
@@ -365,3 +362,29 @@ def test_single_orientation_readers_give_the_batch_path_numbers() -> None:
         np.testing.assert_array_equal(one.as_matrix(), batch.as_matrix()[k])
         np.testing.assert_array_equal(one.as_angles(degrees=True), batch.as_angles(degrees=True)[k])
         np.testing.assert_array_equal(one.abdfgh, batch.abdfgh[k])
+
+
+@pytest.mark.parametrize(
+    ("R", "t", "message"),
+    [
+        (np.diag([1.0, 1.0, -1.0]), np.zeros(3), "determinant 1"),
+        (2.0 * np.eye(3), np.zeros(3), "orthonormal"),
+        (np.eye(3) + 1e-4, np.zeros(3), "orthonormal"),
+        (np.eye(4), np.zeros(3), r"R to have shape"),
+        (np.eye(3), np.zeros(2), r"t to have shape"),
+        (np.eye(3), [0.0, np.nan, 0.0], "finite"),
+        (np.stack([np.eye(3)] * 2), np.zeros(3), "one rotation"),
+    ],
+)
+def test_a_transform_refuses_what_is_not_a_rigid_motion(R: Any, t: Any, message: str) -> None:
+    """Transform(R, t) used to keep any 3x3 matrix (a reflection, a scale) as its rotation."""
+    with pytest.raises(posekit.InvalidInputError, match=message):
+        posekit.Transform(R, t)
+
+
+def test_a_transform_keeps_a_rotation_within_the_tolerance_as_given() -> None:
+    R = Rotation.from_rotvec([0.3, -0.2, 0.9]).as_matrix()
+    nearly = R + 2e-7 * np.eye(3)  # a file's rounding: inside MATRIX_TOLERANCE
+    np.testing.assert_array_equal(posekit.Transform(nearly, [1, 2, 3]).R, nearly)
+    composed = posekit.Transform(R, [1, 2, 3]).inv() * posekit.Transform(R, [1, 2, 3])
+    assert np.abs(composed.R - np.eye(3)).max() < 1e-15 and np.abs(composed.t).max() < 1e-15
