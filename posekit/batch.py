@@ -19,7 +19,7 @@ from posekit.engines.local import run_batch
 from posekit.errors import InvalidInputError, OutputError, OutputExistsError
 from posekit.inputs import expand_inputs
 from posekit.pipeline import DetectorConfig, UnitResult
-from posekit.records import SCHEMA, RecordWriter
+from posekit.records import DETECTION_SCHEMA, RecordWriter
 
 __all__ = [
     "BatchSummary",
@@ -116,7 +116,7 @@ def _drive(
                 summary.failures.append((result.source, result.error))
                 warn(f"warning: {result.error}")
             else:
-                summary.tags += sum(r["schema"] == SCHEMA for r in result.records)
+                summary.tags += sum(r["schema"] == DETECTION_SCHEMA for r in result.records)
                 writer.write(result.records)
             if bar is not None:
                 bar.update(1)

@@ -261,8 +261,9 @@ class Camera:
         result: FloatArray = np.asarray(out, dtype=np.float64).reshape(-1, 2)
         return result
 
-    def project_ideal(self, ideal: npt.ArrayLike) -> FloatArray:
-        """Ideal (undistorted) pixel coordinates ``(..., 2)`` to distorted ones."""
+    def distort_points(self, ideal: npt.ArrayLike) -> FloatArray:
+        """Ideal (undistorted) pixel coordinates ``(..., 2)`` to distorted ones: the inverse
+        of :meth:`undistort_points`."""
         pts = check_trailing_shape(as_float_array(ideal, "ideal"), "ideal", (2,))
         if not self.has_distortion:
             return np.array(pts, dtype=np.float64)

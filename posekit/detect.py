@@ -101,7 +101,7 @@ class Detector:
         self._fov_cameras: dict[tuple[int, int], Camera] = {}
         resolved = {family.name: family for family in map(get_family, families)}
         self.families = tuple(resolved)
-        self._cells = {name: family.width_at_border for name, family in resolved.items()}
+        self._width_at_border = {name: family.width_at_border for name, family in resolved.items()}
         self.backend_name = backend
         self.camera = camera
         self.tag_size = None if tag_size is None else check_positive(tag_size, "tag_size")
@@ -166,7 +166,7 @@ class Detector:
             fits = refine_quads_many(
                 [f.gray for f in found],
                 [np.array([d.corners for d in ds]).reshape(-1, 4, 2) for ds in batch],
-                [[self._cells[d.family] for d in ds] for ds in batch],
+                [[self._width_at_border[d.family] for d in ds] for ds in batch],
                 self.camera,
             )
             batch = [

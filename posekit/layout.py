@@ -203,7 +203,7 @@ class Layout:
                 turn = entry["pose"]["rotation"]["quaternion"]
                 centre = np.array([move["x"], move["y"], move["z"]], dtype=np.float64)
                 quat = np.array([turn["X"], turn["Y"], turn["Z"], turn["W"]], dtype=np.float64)
-                pose = Orientation.from_quat(quat).as_matrix()
+                wpilib2field = Orientation.from_quat(quat).as_matrix()
             except (KeyError, TypeError, ValueError) as exc:
                 raise LayoutError(
                     f"{where}: expected 'ID' and 'pose' with 'translation' x, y, z and "
@@ -211,7 +211,9 @@ class Layout:
                 ) from exc
             if (fam, marker) in tags:
                 raise LayoutError(f"{where}: duplicate tag {fam} id {marker}.")
-            tags[(fam, marker)] = LayoutTag(fam, marker, size, Transform(pose @ _WPILIB, centre))
+            tags[(fam, marker)] = LayoutTag(
+                fam, marker, size, Transform(wpilib2field @ _WPILIB, centre)
+            )
         if not tags:
             raise LayoutError(f"{source}: expected at least one tag, got none.")
         return cls(tags, source)

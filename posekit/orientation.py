@@ -125,7 +125,7 @@ def _blocks(n: int) -> Iterator[slice]:
         yield slice(start, min(start + _BLOCK, n))
 
 
-def _frame_from_points(nose: FloatArray, side: FloatArray) -> FloatArray:
+def _abdfgh_from_points(nose: FloatArray, side: FloatArray) -> FloatArray:
     """a, b, d, f, g, h, component first (shape ``(6, ...)``), from nose and side arrays.
 
     The work runs block by block over the flattened batch, vectorised within a block, so that
@@ -291,7 +291,7 @@ def _matrix_from_abdfgh(p: FloatArray) -> FloatArray:
 
 def _abdfgh_from_matrix(matrix: FloatArray) -> FloatArray:
     """Component-first a..h of rotation matrices: nose ``e_x`` (column 0), side ``e_y``."""
-    return _frame_from_points(matrix[..., :, 0], matrix[..., :, 1])
+    return _abdfgh_from_points(matrix[..., :, 0], matrix[..., :, 1])
 
 
 def _check_vectors(value: npt.ArrayLike, name: str, size: int) -> FloatArray:
@@ -365,7 +365,7 @@ class Orientation:
                 f"Expected nose and side to broadcast, got shapes {nose_arr.shape} and "
                 f"{side_arr.shape}."
             ) from exc
-        return cls(_frame_from_points(nose_arr, side_arr), _private=True)
+        return cls(_abdfgh_from_points(nose_arr, side_arr), _private=True)
 
     @classmethod
     def from_angles(

@@ -20,7 +20,7 @@ __all__ = [
     "BODY_SCHEMA",
     "CAMERA_SCHEMA",
     "CSV_COLUMNS",
-    "SCHEMA",
+    "DETECTION_SCHEMA",
     "RecordWriter",
     "body_record",
     "camera_record",
@@ -29,7 +29,7 @@ __all__ = [
 ]
 
 #: Name and version of the record schema; bumped on any incompatible change.
-SCHEMA = "posekit.detection/1"
+DETECTION_SCHEMA = "posekit.detection/1"
 #: The camera record written per image with ``--layout``.
 CAMERA_SCHEMA = "posekit.camera/1"
 #: The body record written per image and seen layout body with ``--layout``.
@@ -43,7 +43,7 @@ def _round(values: Any, digits: int = 9) -> Any:
 def detection_record(image: str, frame: int | None, det: Detection) -> dict[str, Any]:
     """One JSON-ready record for one detection."""
     record: dict[str, Any] = {
-        "schema": SCHEMA,
+        "schema": DETECTION_SCHEMA,
         "image": image,
         "frame": frame,
         "family": det.family,
@@ -202,7 +202,7 @@ class RecordWriter:
 
     def write(self, records: Iterable[dict[str, Any]]) -> None:
         for record in records:
-            if self._csv is not None and record.get("schema") != SCHEMA:
+            if self._csv is not None and record.get("schema") != DETECTION_SCHEMA:
                 continue  # CSV rows are detections; camera and body records need JSON Lines
             if self._csv is not None:
                 self._csv.writerow(flatten_record(record))

@@ -87,7 +87,7 @@ def _band(
     """
     n = len(p)
     if camera is not None:
-        pq = camera.project_ideal(np.concatenate([p, q]))
+        pq = camera.distort_points(np.concatenate([p, q]))
         p_img, q_img = pq[:n], pq[n:]
     else:
         p_img, q_img = p, q
@@ -427,7 +427,7 @@ def _intersect(normals: FloatArray, rho: FloatArray) -> FloatArray:
 def refine_quads(
     gray: npt.NDArray[np.generic],
     corners: FloatArray,
-    cells: npt.ArrayLike,
+    width_at_border: npt.ArrayLike,
     camera: Camera | None = None,
     *,
     max_shift: float = MAX_SHIFT_PX,
@@ -439,7 +439,7 @@ def refine_quads(
     gray : ndarray, shape (H, W)
     corners : ndarray, shape (T, 4, 2)
         The detector's corners in posekit's order.
-    cells : array_like of int, shape (T,)
+    width_at_border : array_like of int, shape (T,)
         Cells across each detection square (``Family.width_at_border``); bounds the band.
     camera : Camera, optional
         With lens distortion, sides are fitted in undistorted coordinates.
@@ -451,13 +451,13 @@ def refine_quads(
     list of EdgeFit
         One per tag; ``ok`` is False (and the input corners kept) where a side cannot be fitted.
     """
-    return refine_quads_many([gray], [corners], [cells], camera, max_shift=max_shift)[0]
+    return refine_quads_many([gray], [corners], [width_at_border], camera, max_shift=max_shift)[0]
 
 
 def refine_quads_many(
     grays: Sequence[npt.NDArray[np.generic]],
     corners: Sequence[FloatArray],
-    cells: Sequence[npt.ArrayLike],
+    width_at_border: Sequence[npt.ArrayLike],
     camera: Camera | None = None,
     *,
     max_shift: float = MAX_SHIFT_PX,
@@ -473,8 +473,8 @@ def refine_quads_many(
     quads = np.concatenate(quads_per_image)
     ideal = use_camera.undistort_points(quads) if use_camera is not None else quads
     sides = np.linalg.norm(np.roll(quads, -1, axis=1) - quads, axis=2)  # (T, 4), image px
-    cells_all = np.concatenate([np.asarray(c, dtype=np.float64).reshape(-1) for c in cells])
-    cell_px = sides.min(axis=1) / cells_all
+    across = np.concatenate([np.asarray(c, dtype=np.float64).reshape(-1) for c in width_at_border])
+    cell_px = sides.min(axis=1) / across
     # Band and blur are chosen in image pixels; the fit runs in ideal ones. ``scale``: ideal
     # pixels per image pixel across each side (1 without distortion; 3 and more at the rim
     # of a fisheye image).
@@ -504,8 +504,8 @@ def refine_quads_many(
     ideal_corners = np.nan_to_num(refined)
     corner_cov = _corner_covariance(n_fit, ideal_corners, line_cov.reshape(-1, 4, 2, 2))
     if use_camera is not None:
-        refined = use_camera.project_ideal(ideal_corners)
-        J = corners_jacobian(use_camera.project_ideal, ideal_corners)  # (T, 8, 8)
+        refined = use_camera.distort_points(ideal_corners)
+        J = corners_jacobian(use_camera.distort_points, ideal_corners)  # (T, 8, 8)
         corner_cov = J @ corner_cov @ J.transpose(0, 2, 1)
     shift = np.linalg.norm(refined - quads, axis=2).max(axis=1)
     good = ok.reshape(-1, 4).all(axis=1) & (cell_px >= MIN_CELL_PX) & finite & (shift <= max_shift)
@@ -556,10 +556,12 @@ def _corner_covariance(
 def refine_corners(
     gray: npt.NDArray[np.generic],
     corners: FloatArray,
-    cells: int,
+    width_at_border: int,
     camera: Camera | None = None,
     *,
     max_shift: float = MAX_SHIFT_PX,
 ) -> EdgeFit:
     """Refine the four corners ``(4, 2)`` of one tag; see :func:`refine_quads`."""
-    return refine_quads(gray, np.asarray(corners)[None], [cells], camera, max_shift=max_shift)[0]
+    return refine_quads(
+        gray, np.asarray(corners)[None], [width_at_border], camera, max_shift=max_shift
+    )[0]

@@ -114,7 +114,7 @@ def test_undistort_and_project_are_inverse_for_both_models() -> None:
         Camera(K, DIST, 640, 480),
         Camera(K, [0.01, -0.02, 0.003, -0.0004], 640, 480, model="fisheye"),
     ):
-        back = cam.project_ideal(cam.undistort_points(pixels))
+        back = cam.distort_points(cam.undistort_points(pixels))
         assert np.abs(back - pixels).max() < 1e-6
 
 

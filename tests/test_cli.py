@@ -19,7 +19,7 @@ import posekit
 from data_synth.dataset import read_truth, write_dataset
 from data_synth.render import render_scene
 from posekit.draw import axis_endpoints
-from posekit.records import CSV_COLUMNS, SCHEMA, read_jsonl
+from posekit.records import CSV_COLUMNS, DETECTION_SCHEMA, read_jsonl
 from tests.conftest import (
     CAM2WORLD,
     CAMERA,
@@ -98,7 +98,7 @@ def test_detect_writes_one_record_per_detection_in_input_order(
     ]
     by_key = {(Path(t.image).name, tag.id): tag for t in truth for tag in t.tags}
     for record in found:
-        assert record["schema"] == SCHEMA and record["frame"] is None
+        assert record["schema"] == DETECTION_SCHEMA and record["frame"] is None
         tag = by_key[(Path(record["image"]).name, record["id"])]
         assert np.abs(np.array(record["corners"]) - tag.corners).max() < 0.3
         pose = record["pose"]
@@ -541,7 +541,7 @@ def test_a_closed_pipe_ends_quietly(dataset: Path) -> None:
     producer.stdout.close()  # what head does after its line
     stderr = producer.stderr.read().decode()
     assert producer.wait(timeout=120) == 141
-    assert json.loads(first)["schema"] == SCHEMA
+    assert json.loads(first)["schema"] == DETECTION_SCHEMA
     assert "Traceback" not in stderr and "BrokenPipe" not in stderr, stderr
 
 
