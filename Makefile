@@ -20,7 +20,7 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/mypy --strict posekit data_synth
+	$(BIN)/mypy --strict posekit data_synth cli bench/*.py tests
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)

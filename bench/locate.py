@@ -36,6 +36,12 @@ def deg(R1: np.ndarray, R2: np.ndarray) -> float:
     return float(np.degrees(angle_between(R1, R2)))
 
 
+def posed(det: Detection) -> posekit.TagPose:
+    """The detection's pose: every detection here was given a camera and a size."""
+    assert det.pose is not None, (det.family, det.id)
+    return det.pose
+
+
 def board_layout(n: int, rng: np.random.Generator) -> Layout:
     cols = int(np.ceil(np.sqrt(n * 1.5)))
     tags = []
@@ -118,7 +124,7 @@ def scene_errors(
     located: CameraLocation, dets: list[Detection], layout: Layout, cam2world: Transform
 ) -> tuple[float, float, float, float]:
     """Rotation (deg) and position (m) errors of the joint pose and of the best single tag."""
-    singles = [layout[(d.family, d.id)].tag2world * d.pose.cam2tag for d in dets]
+    singles = [layout[(d.family, d.id)].tag2world * posed(d).cam2tag for d in dets]
     return (
         deg(located.cam2world.R, cam2world.R),
         float(np.linalg.norm(located.cam2world.t - cam2world.t)),
@@ -180,7 +186,7 @@ def body(scenes: int) -> None:
             np.diag([1.0, -1.0, -1.0])
             @ Rotation.from_euler("xyz", rng.uniform(-35, 35, 3), degrees=True).as_matrix()
         )
-        body2cam = Transform(R, [rng.uniform(-0.2, 0.2), rng.uniform(-0.1, 0.1), 3.0])
+        body2cam = Transform(R, np.array([rng.uniform(-0.2, 0.2), rng.uniform(-0.1, 0.1), 3.0]))
         specs = []
         for i, point in on_body.items():
             tag2cam = body2cam * Transform(np.eye(3), np.array(point) - [0.25, 0.25, 0.0])
@@ -193,7 +199,7 @@ def body(scenes: int) -> None:
             continue
         plain.append(deg(body_orientation(dets, origin=0, nose=1, side=2).as_matrix(), R))
         shaped.append(deg(body_orientation(dets, body=arm, camera=camera).as_matrix(), R))
-        per_tag.append([deg(d.pose.tag2cam.R, R) for d in dets])
+        per_tag.append([deg(posed(d).tag2cam.R, R) for d in dets])
     tags = np.median(np.array(per_tag), axis=0)
     print(f"4. three tags 0.5 m apart at 3 m, {len(plain)} scenes: median error")
     print(

@@ -53,7 +53,8 @@ def main() -> None:
         return R
 
     def scipy_run() -> np.ndarray:
-        return Rotation.from_euler("ZYX", euler).as_matrix()
+        matrices: np.ndarray = Rotation.from_euler("ZYX", euler).as_matrix()
+        return matrices
 
     err = np.abs(posekit_run() - triad_run()).max()
     err_scipy = np.abs(posekit_run() - scipy_run()).max()

@@ -25,6 +25,7 @@ import argparse
 import os
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -112,13 +113,13 @@ def main() -> None:
         config = DetectorConfig(camera=camera, tag_size=TAG)
         out = Path(scratch) / "poses.jsonl"
 
-        runs = {
+        runs: dict[str, Callable[[], int]] = {
             "bare imread+apriltag+solvePnP": lambda: bare_loop(files, camera),
             "posekit detect --workers 1": lambda: posekit_run(folder, config, 1, out),
             "posekit detect --workers 2": lambda: posekit_run(folder, config, 2, out),
         }
         best = dict.fromkeys(runs, float("inf"))
-        tags = {}
+        tags: dict[str, int] = {}
         for _ in range(args.repeat):
             for name, fn in runs.items():
                 start = time.perf_counter()

@@ -7,7 +7,8 @@ import sys
 from typing import Any
 
 from posekit.batch import annotate_files
-from posekit_cli.common import add_detector_arguments, detector_config
+
+from .common import add_detector_arguments, detector_config
 
 EXAMPLE = """example:
   posekit annotate photos/ --camera camera.yaml --tag-size 0.16 --out-dir annotated/"""

@@ -8,7 +8,8 @@ from typing import Any
 
 from posekit.batch import detect_files, format_for
 from posekit.errors import UsageError
-from posekit_cli.common import add_detector_arguments, detector_config
+
+from .common import add_detector_arguments, detector_config
 
 EXAMPLE = """example:
   posekit detect photos/ --camera camera.yaml --tag-size 0.16 --out poses.jsonl

@@ -12,7 +12,8 @@ from collections.abc import Sequence
 
 import posekit
 from posekit.errors import OutputExistsError, PosekitError
-from posekit_cli import annotate, demo, detect, eval, synth
+
+from . import annotate, demo, detect, eval, synth
 
 EXAMPLE = """examples:
   posekit demo

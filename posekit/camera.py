@@ -57,6 +57,24 @@ class Camera:
     #: Whether any distortion coefficient is non-zero; set once, as K and dist are read-only.
     _distorted: bool = field(init=False, repr=False)
 
+    def __init__(
+        self,
+        K: npt.ArrayLike,
+        dist: npt.ArrayLike = (),
+        width: int | None = None,
+        height: int | None = None,
+        model: DistortionModel = "pinhole",
+    ) -> None:
+        for name, value in (
+            ("K", K),
+            ("dist", dist),
+            ("width", width),
+            ("height", height),
+            ("model", model),
+        ):
+            object.__setattr__(self, name, value)
+        self.__post_init__()
+
     def __post_init__(self) -> None:
         K = check_trailing_shape(as_float_array(self.K, "K"), "K", (3, 3))
         if K.shape != (3, 3):

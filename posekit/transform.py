@@ -36,9 +36,9 @@ class Transform:
     R: FloatArray
     t: FloatArray
 
-    def __post_init__(self) -> None:
-        R = check_rotation(np.array(as_float_array(self.R, "R")), "R")
-        t = check_trailing_shape(np.array(as_float_array(self.t, "t")), "t", (3,))
+    def __init__(self, R: npt.ArrayLike, t: npt.ArrayLike) -> None:
+        R = check_rotation(np.array(as_float_array(R, "R")), "R")
+        t = check_trailing_shape(np.array(as_float_array(t, "t")), "t", (3,))
         if R.ndim != 2 or t.ndim != 1:
             raise InvalidInputError(
                 f"Expected one rotation (3, 3) and one translation (3,), got {R.shape} and "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -121,3 +122,16 @@ def body_scene(
     image, _ = render_scene(spec)
     camera = spec.camera_model()
     return body2cam, posekit.detect(image, camera=camera, tag_size=0.16), camera
+
+
+def imread(path: str | Path, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
+    """``cv2.imread`` of a file the test wrote: an array, never None."""
+    image = cv2.imread(str(path), flags)
+    assert image is not None, path
+    return image
+
+
+def pose_of(det: posekit.Detection) -> posekit.TagPose:
+    """A detection's pose, for detections made with a camera and a size."""
+    assert det.pose is not None, (det.family, det.id)
+    return det.pose

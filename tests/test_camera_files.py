@@ -129,7 +129,8 @@ def test_each_tools_file_reads_as_the_tool_wrote_it(name: str) -> None:
     camera = Camera.from_file(
         f"{DATA / name.split('#')[0]}{'#' + name.split('#')[1] if '#' in name else ''}"
     )
-    np.testing.assert_allclose(camera.K, [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], rtol=1e-15)
+    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=float)
+    np.testing.assert_allclose(camera.K, K, rtol=1e-15)
     np.testing.assert_allclose(camera.dist, dist, rtol=1e-15)
     assert (camera.width, camera.height, camera.model) == (width, height, model)
 

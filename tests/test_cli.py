@@ -26,6 +26,7 @@ from tests.conftest import (
     ON_BODY,
     board,
     body_scene,
+    imread,
     render_layout,
     scene,
     tag_spec,
@@ -249,7 +250,7 @@ def test_fov_camera_warns_and_fits_each_image_size(dataset: Path, tmp_path: Path
     images of another size failed. Now each image gets a camera for its own size."""
     image = sorted((dataset / "images").iterdir())[0]
     half = tmp_path / "b_half.png"
-    cv2.imwrite(str(half), cv2.resize(cv2.imread(str(image)), (640, 360), cv2.INTER_AREA))
+    cv2.imwrite(str(half), cv2.resize(imread(image), (640, 360), interpolation=cv2.INTER_AREA))
     (tmp_path / "a_corrupt.png").write_text("not an image")
     shutil.copy(image, tmp_path / "c_full.png")
     done = run("detect", tmp_path, "--fov", "70", "--tag-size", "0.16", "--workers", "1")
@@ -295,12 +296,12 @@ def test_sizes_file_sets_size_per_id(dataset: Path, tmp_path: Path) -> None:
 
 def test_video_frames_are_numbered(dataset: Path, tmp_path: Path) -> None:
     video = tmp_path / "clip.avi"
-    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (1280, 720))
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter.fourcc(*"MJPG"), 10, (1280, 720))
     if not writer.isOpened():
         pytest.skip("this OpenCV build cannot write MJPG AVI files")
     images = sorted((dataset / "images").iterdir())
     for path in images:
-        writer.write(cv2.imread(str(path)))
+        writer.write(imread(path))
     writer.release()
     done = run(
         "detect",
@@ -373,7 +374,7 @@ def test_annotated_axes_lie_where_the_pose_projects_them(tmp_path: Path) -> None
         "--quiet",
     )
     assert done.returncode == 0, done.stderr
-    drawn = cv2.imread(str(tmp_path / "out" / "in.png")).astype(int)
+    drawn = imread(tmp_path / "out" / "in.png").astype(int)
     (record,) = records((tmp_path / "out" / "poses.jsonl").read_text())
     pose = record["pose"]["tag2cam"]
     tag2cam = posekit.Transform(np.array(pose["R"]), np.array(pose["t"]))
@@ -452,7 +453,7 @@ def test_layout_adds_one_camera_record_per_image_and_world_axes(tmp_path: Path) 
     assert as_csv.returncode == 2 and "--format jsonl" in as_csv.stderr
     drawn = run("annotate", *args, "--out-dir", tmp_path / "out")
     assert drawn.returncode == 0, drawn.stderr
-    picture = cv2.imread(str(tmp_path / "out" / "wall.png")).astype(int)
+    picture = imread(tmp_path / "out" / "wall.png").astype(int)
     ends = axis_endpoints(CAM2WORLD.inv(), camera, 1.5 * 0.16)
     for axis, color in enumerate(((0, 0, 255), (0, 255, 0))):  # world x, y (z looks at us)
         x, y = np.round(ends[0] + 0.7 * (ends[axis + 1] - ends[0])).astype(int)
@@ -556,7 +557,7 @@ def test_bad_images_fail_by_name_and_the_rest_are_written(dataset: Path, tmp_pat
     good = sorted((dataset / "images").iterdir())[:2]
     for image in good:
         shutil.copy(image, folder / image.name)
-    _, jpeg = cv2.imencode(".jpg", cv2.imread(str(good[0])))
+    _, jpeg = cv2.imencode(".jpg", imread(good[0]))
     (folder / "truncated.jpg").write_bytes(jpeg.tobytes()[: jpeg.size // 2])
 
     def chunk(kind: bytes, data: bytes) -> bytes:

@@ -13,6 +13,8 @@ import numpy as np
 import pytest
 
 import posekit
+from data_synth.render import TagTruth
+from data_synth.spec import SceneSpec
 from posekit import Camera, Detector, ImageError, InvalidInputError, angle_between
 from posekit.backends.apriltag import APRILTAG_PIXEL_OFFSET, AprilTagBackend
 from posekit.pose import tag_object_points
@@ -24,7 +26,7 @@ def deg(r1: np.ndarray, r2: np.ndarray) -> float:
 
 
 @pytest.fixture(scope="module")
-def one_tag() -> tuple[Camera, np.ndarray, posekit.Detection, object]:
+def one_tag() -> tuple[Camera, np.ndarray, TagTruth, SceneSpec]:
     spec, image, truth = scene(tag_spec())
     return spec.camera_model(), image, truth[0], spec
 

@@ -18,6 +18,7 @@ import pytest
 
 from data_synth.dataset import write_dataset
 from posekit.records import read_jsonl
+from tests.conftest import imread
 
 pytestmark = pytest.mark.skipif(
     not Path("/proc/self/fd").is_dir(), reason="finds worker processes through Linux's /proc"
@@ -78,8 +79,8 @@ def folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
     data = tmp_path_factory.mktemp("engines")
     write_dataset(out=data, preset="standard", scenes=24, seed=3)
     images = sorted((data / "images").iterdir())
-    big = cv2.resize(cv2.imread(str(images[0]), cv2.IMREAD_GRAYSCALE), None, fx=3, fy=3)
-    noise = np.random.default_rng(0).integers(0, 12, big.shape, dtype=np.uint8)
+    big = cv2.resize(imread(images[0], cv2.IMREAD_GRAYSCALE), None, fx=3, fy=3)
+    noise = np.random.default_rng(0).integers(0, 12, size=tuple(big.shape), dtype=np.uint8)
     cv2.imwrite(str(data / "images" / f"{images[9].stem}_big.png"), cv2.add(big, noise))
     return data
 

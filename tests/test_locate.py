@@ -16,7 +16,11 @@ from data_synth.render import render_scene
 from data_synth.spec import SceneSpec, TagSpec, as_mat3, as_vec3
 from posekit import Layout, LayoutError, Transform, body_orientation, locate_camera
 from posekit.orientation import angle_between
-from tests.conftest import CAM2WORLD, CAMERA, ON_BODY, board, body_scene, render_layout
+from tests.conftest import CAM2WORLD, CAMERA, ON_BODY, board, body_scene, pose_of, render_layout
+
+
+def deg(R1: np.ndarray, R2: np.ndarray) -> float:
+    return float(np.degrees(angle_between(R1, R2)))
 
 
 def test_layout_orientation_forms_give_the_same_pose(tmp_path: Path) -> None:
@@ -112,6 +116,7 @@ def test_joint_pose_from_a_board_beats_every_single_tag() -> None:
     position = np.linalg.norm(located.cam2world.t - CAM2WORLD.t)
     singles = []
     for det in detections:
+        assert det.pose is not None
         cam2world = layout[(det.family, det.id)].tag2world * det.pose.cam2tag
         singles.append(np.degrees(angle_between(cam2world.R, CAM2WORLD.R)))
     assert rotation < 0.05 and position < 0.003, (rotation, position)
@@ -151,7 +156,7 @@ def test_body_orientation_from_three_tag_positions() -> None:
     error = np.degrees(angle_between(orientation.as_matrix(), body2cam.R))
     assert error < 0.2  # measured 0.046 deg
     # Each tag lies flat on the body, so each single-tag pose is the body's rotation too.
-    per_tag = [np.degrees(angle_between(d.pose.tag2cam.R, body2cam.R)) for d in detections]
+    per_tag = [deg(pose_of(d).tag2cam.R, body2cam.R) for d in detections]
     assert len(per_tag) == 3 and max(per_tag) < 0.2  # measured 0.03-0.06 deg
     with pytest.raises(posekit.InvalidInputError, match=r"side \(id 9\)"):
         body_orientation(detections, origin=0, nose=1, side=9)
@@ -178,7 +183,9 @@ def test_grid_board_layout_matches_opencvs_board(dictionary: str, turns: int) ->
     d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary))
     board = cv2.aruco.GridBoard((4, 3), 0.1, 0.03, d, np.arange(5, 17, dtype=np.int32))
     assert len(layout) == 12
-    for marker, points in zip(board.getIds().ravel(), board.getObjPoints(), strict=True):
+    for marker, points in zip(
+        np.asarray(board.getIds()).ravel(), board.getObjPoints(), strict=True
+    ):
         expected = np.roll(np.asarray(points, dtype=np.float64), -turns, axis=0)
         tag = layout[(family, int(marker))]
         np.testing.assert_allclose(tag.corners_world(), expected, atol=1e-7)
@@ -323,7 +330,9 @@ def test_body_shape_makes_orientation_from_positions_beat_each_tag() -> None:
         {"bodies": [{"name": "arm", "origin": 0, "nose": 1, "side": 2, "points": ON_BODY}]}
     ).bodies["arm"]
     rng = np.random.default_rng(5)
-    shaped, plain, per_tag = [], [], []
+    shaped: list[float] = []
+    plain: list[float] = []
+    per_tag: list[list[float]] = []
     for seed in range(8):
         euler = tuple(rng.uniform(15, 35, 3) * rng.choice([-1, 1], 3))
         body2cam, dets, camera = body_scene(euler, seed)
@@ -332,8 +341,8 @@ def test_body_shape_makes_orientation_from_positions_beat_each_tag() -> None:
             (shaped, body_orientation(dets, body=arm, camera=camera)),
             (plain, body_orientation(dets, origin=0, nose=1, side=2)),
         ):
-            found.append(np.degrees(angle_between(orientation.as_matrix(), body2cam.R)))
-        per_tag.append([np.degrees(angle_between(d.pose.tag2cam.R, body2cam.R)) for d in dets])
+            found.append(deg(orientation.as_matrix(), body2cam.R))
+        per_tag.append([deg(pose_of(d).tag2cam.R, body2cam.R) for d in dets])
     best_tag = np.median(per_tag, axis=0).min()
     assert np.median(shaped) < best_tag
     assert np.median(shaped) < 0.5 * np.median(plain)

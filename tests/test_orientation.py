@@ -265,11 +265,13 @@ def test_angle_between_resolves_tiny_angles() -> None:
             r"at index 1\.$",
         ),
         (
-            lambda: Orientation.from_points([[1, 0, 0], [1, np.nan, 0]], [0, 0, 1]),
+            lambda: Orientation.from_points(np.array([[1, 0, 0], [1, np.nan, 0]]), [0, 0, 1]),
             r"^Expected nose to be finite, got NaN or inf at index 1\.$",
         ),
         (
-            lambda: Orientation.from_points([[1, 0, 0], [1, 1, 0]], [[0, 0, 1], [0, np.inf, 1]]),
+            lambda: Orientation.from_points(
+                [[1, 0, 0], [1, 1, 0]], np.array([[0, 0, 1], [0, np.inf, 1]])
+            ),
             r"^Expected side to be finite, got NaN or inf at index 1\.$",
         ),
         (

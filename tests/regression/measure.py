@@ -15,10 +15,10 @@ from typing import Any
 from data_synth.dataset import dataset_specs
 from data_synth.evaluate import Match, Summary, evaluate_scenes
 
-try:
+if sys.version_info >= (3, 11):
     import tomllib
-except ModuleNotFoundError:  # Python 3.10
-    import tomli as tomllib  # type: ignore[no-redef]
+else:  # Python 3.10
+    import tomli as tomllib
 
 THRESHOLDS = Path(__file__).with_name("thresholds.toml")
 

@@ -18,7 +18,7 @@ from tests.regression.measure import CHECKS, load_thresholds, measure
 THRESHOLDS = load_thresholds()
 
 
-def _measured(preset: str):  # type: ignore[no-untyped-def]
+def _measured(preset: str):
     entry = THRESHOLDS[preset]
     return measure(preset, entry["scenes"], entry["seed"])
 
