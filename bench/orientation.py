@@ -45,7 +45,7 @@ def main() -> None:
         return Orientation.from_points(D, S).as_matrix()
 
     def triad_run() -> np.ndarray:
-        # The baseline of issue 2, verbatim.
+        # The baseline: the textbook TRIAD frame, as users write it with numpy.
         ex = D / np.linalg.norm(D, axis=-1, keepdims=True)
         ey = S - (S * ex).sum(-1, keepdims=True) * ex
         ey /= np.linalg.norm(ey, axis=-1, keepdims=True)

@@ -34,8 +34,10 @@ class Detection:
     hamming : int
         Bits corrected when decoding.
     decision_margin : float
-        AprilTag's decision margin; for the aruco backend, the share of border and data bits
-        that read correctly, scaled to 0..100 (NaN when unknown).
+        The AprilTag library's decision margin (its header: "the average difference between
+        the intensity of a data bit versus the decision threshold", in grey levels; higher is
+        a surer decode); NaN from the aruco backend, for which OpenCV gives no margin.
+        Records write NaN as null.
     backend : str
         ``"apriltag"`` or ``"aruco"``.
     refined : bool

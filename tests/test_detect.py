@@ -48,7 +48,8 @@ def test_corners_frame_and_pose_match_ground_truth(backend: str, one_tag: tuple)
 
 
 def test_apriltag_library_corners_sit_half_a_pixel_off_opencv_convention(one_tag: tuple) -> None:
-    """Pins DEVELOPERS.md: the library's corners are +0.5 px in x and y against the truth."""
+    """The AprilTag library's corners are +0.5 px in x and y against the truth (its pixel
+    convention, docs/conventions.md)."""
     _, image, truth, _ = one_tag
     (det,) = AprilTagBackend().detect(image)
     library = det.corners + APRILTAG_PIXEL_OFFSET  # as the library reported them
@@ -58,7 +59,7 @@ def test_apriltag_library_corners_sit_half_a_pixel_off_opencv_convention(one_tag
 
 
 def test_opencv_image_of_an_apriltag_is_the_upright_tag_turned_180_degrees(one_tag: tuple) -> None:
-    """Pins DEVELOPERS.md: OpenCV's corner 0 is the AprilTag-upright bottom-right corner, and a
+    """OpenCV's corner 0 is the AprilTag-upright bottom-right corner, and a
     frame built on OpenCV's own order is the true frame turned 180 degrees about the normal."""
     camera, image, truth, _ = one_tag
     dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)

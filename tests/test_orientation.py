@@ -227,7 +227,8 @@ def test_batch_protocol_and_repr() -> None:
 
 
 def test_angle_between_resolves_tiny_angles() -> None:
-    """Pins the brief's fact: arccos of the trace bottoms out; the chordal formula does not."""
+    """arccos of the trace cannot resolve angles below about 1e-6 degrees; the chordal formula
+    that angle_between uses can."""
     for angle in (1e-13, 1e-10, 1e-7):
         R = Rotation.from_rotvec([0.0, 0.0, angle]).as_matrix()
         assert angle_between(R, np.eye(3)) == pytest.approx(angle, rel=1e-3)
