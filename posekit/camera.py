@@ -135,7 +135,24 @@ class Camera:
         height: int | None = None,
         model: DistortionModel = "pinhole",
     ) -> Camera:
-        """Camera from focal lengths and principal point in pixels."""
+        """Camera from focal lengths and principal point in pixels.
+
+        Parameters
+        ----------
+        fx, fy : float
+            Focal lengths in pixels.
+        cx, cy : float
+            Principal point in OpenCV's pixel convention (pixel centres on integers).
+        dist : array_like, optional
+            Distortion coefficients, as for ``Camera``.
+        width, height : int, optional
+            The calibrated image size.
+        model : {"pinhole", "fisheye"}
+
+        Returns
+        -------
+        Camera
+        """
         K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
         return cls(K, np.asarray(dist, dtype=np.float64), width, height, model)
 
@@ -145,6 +162,18 @@ class Camera:
 
         Square pixels, principal point at the image centre, no distortion. Poses from it are
         only as good as that guess; calibrate for real work.
+
+        Parameters
+        ----------
+        width, height : int
+            Image size in pixels.
+        hfov_deg : float
+            Horizontal field of view in degrees, in (0, 180).
+
+        Returns
+        -------
+        Camera
+            Calibrated for ``width`` x ``height``.
         """
         hfov_deg = check_hfov(hfov_deg)
         fx = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
@@ -162,6 +191,15 @@ class Camera:
         calibration JSON, ViSP XML and JSON, and posekit's JSON (:meth:`as_dict`).
         ``path#NAME`` picks one camera of a file that holds several (``chain.yaml#cam1``).
         A distortion posekit does not read is refused, never dropped.
+
+        Parameters
+        ----------
+        path : str or Path
+            The file, optionally with ``#NAME`` for one camera of several.
+
+        Returns
+        -------
+        Camera
 
         Raises
         ------
@@ -206,7 +244,13 @@ class Camera:
         return self._distorted
 
     def key(self) -> tuple[bytes, bytes, int | None, int | None, str]:
-        """A hashable value that two cameras share exactly when they are the same camera."""
+        """A hashable value that two cameras share exactly when they are the same camera.
+
+        Returns
+        -------
+        tuple
+            ``K`` and the coefficients as bytes, the size and the model.
+        """
         return (self.K.tobytes(), self.dist.tobytes(), self.width, self.height, self.model)
 
     # Operations -----------------------------------------------------------------------------
@@ -215,6 +259,21 @@ class Camera:
         """The same camera for images resized to ``width`` x ``height``.
 
         Pixel centres stay on integer coordinates: ``c' = (c + 0.5) s - 0.5``.
+
+        Parameters
+        ----------
+        width, height : int
+            The resized images' size.
+
+        Returns
+        -------
+        Camera
+            With ``K`` scaled; the distortion coefficients are unchanged.
+
+        Raises
+        ------
+        InvalidInputError
+            If the camera has no calibrated size.
         """
         if self.size is None:
             raise InvalidInputError(
@@ -230,7 +289,20 @@ class Camera:
         return Camera(K, self.dist, width, height, self.model)
 
     def check_image_size(self, width: int, height: int, name: str = "image") -> None:
-        """Raise unless an image of this size matches the calibrated size."""
+        """Raise unless an image of this size matches the calibrated size.
+
+        Parameters
+        ----------
+        width, height : int
+            The image's size.
+        name : str
+            What to call the image in the error message.
+
+        Raises
+        ------
+        InvalidInputError
+            If the camera has a calibrated size and the image is not of it.
+        """
         if self.size is not None and (width, height) != self.size:
             raise InvalidInputError(
                 f"Expected {name} to be {self.size[0]}x{self.size[1]} as calibrated, got "
@@ -241,6 +313,14 @@ class Camera:
         """Distorted pixel coordinates ``(..., 2)`` to ideal (undistorted) pixel coordinates.
 
         The ideal image is the pinhole projection with the same ``K``.
+
+        Parameters
+        ----------
+        pixels : array_like, shape (..., 2)
+
+        Returns
+        -------
+        ndarray, shape (..., 2)
         """
         pts = check_trailing_shape(as_float_array(pixels, "pixels"), "pixels", (2,))
         flat = pts.reshape(-1, 1, 2)
@@ -256,7 +336,17 @@ class Camera:
         return result
 
     def project(self, points_cam: npt.ArrayLike) -> FloatArray:
-        """Camera-frame points ``(..., 3)`` to distorted pixel coordinates ``(..., 2)``."""
+        """Camera-frame points ``(..., 3)`` to distorted pixel coordinates ``(..., 2)``.
+
+        Parameters
+        ----------
+        points_cam : array_like, shape (..., 3)
+            Points in the camera frame (x right, y down, z forward), metres.
+
+        Returns
+        -------
+        ndarray, shape (..., 2)
+        """
         pts = check_trailing_shape(as_float_array(points_cam, "points"), "points", (3,))
         zero = np.zeros(3)
         return self.project_posed(pts.reshape(-1, 3), zero, zero).reshape(pts.shape[:-1] + (2,))
@@ -268,6 +358,16 @@ class Camera:
         camera, as ``solvePnP`` returns it) to distorted pixels ``(N, 2)``, in one OpenCV call.
 
         For the inner loops of pose estimation: the arrays are not validated.
+
+        Parameters
+        ----------
+        points : array_like, shape (N, 3)
+        rvec, tvec : array_like, shape (3,)
+            The frame to the camera (OpenCV's rotation vector and translation).
+
+        Returns
+        -------
+        ndarray, shape (N, 2)
         """
         flat = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 1, 3)
         r = np.asarray(rvec, dtype=np.float64)
@@ -281,7 +381,16 @@ class Camera:
 
     def distort_points(self, ideal: npt.ArrayLike) -> FloatArray:
         """Ideal (undistorted) pixel coordinates ``(..., 2)`` to distorted ones: the inverse
-        of :meth:`undistort_points`."""
+        of :meth:`undistort_points`.
+
+        Parameters
+        ----------
+        ideal : array_like, shape (..., 2)
+
+        Returns
+        -------
+        ndarray, shape (..., 2)
+        """
         pts = check_trailing_shape(as_float_array(ideal, "ideal"), "ideal", (2,))
         if not self.has_distortion:
             return np.array(pts, dtype=np.float64)
@@ -289,7 +398,13 @@ class Camera:
         return self.project(rays)
 
     def to_file(self, path: str | Path) -> None:
-        """Write an OpenCV ``FileStorage`` file (YAML, XML or JSON by the suffix)."""
+        """Write an OpenCV ``FileStorage`` file (YAML, XML or JSON by the suffix).
+
+        Parameters
+        ----------
+        path : str or Path
+            ``.yaml``/``.yml``, ``.xml`` or ``.json``; :meth:`from_file` reads it back.
+        """
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
         try:
             if self.width is not None and self.height is not None:
@@ -302,7 +417,14 @@ class Camera:
             fs.release()
 
     def as_dict(self) -> dict[str, Any]:
-        """Plain-JSON form (readable back with :meth:`from_file`)."""
+        """Plain-JSON form (readable back with :meth:`from_file`).
+
+        Returns
+        -------
+        dict
+            ``fx``, ``fy``, ``cx``, ``cy``, ``skew``, ``dist``, ``width``, ``height`` and
+            ``model``, as JSON-ready values.
+        """
         return {
             "fx": self.fx,
             "fy": self.fy,

@@ -115,7 +115,18 @@ class Detector:
             raise InvalidInputError(f"Unknown option for the {backend} backend: {exc}") from exc
 
     def camera_for(self, width: int, height: int) -> Camera | None:
-        """The camera for an image of this size: the given one, or one from ``hfov_deg``."""
+        """The camera for an image of this size: the given one, or one from ``hfov_deg``.
+
+        Parameters
+        ----------
+        width, height : int
+            The image's size in pixels.
+
+        Returns
+        -------
+        Camera or None
+            None without a camera or a field of view.
+        """
         if self.hfov_deg is None:
             return self.camera
         camera = self._fov_cameras.get((width, height))
@@ -125,7 +136,18 @@ class Detector:
         return camera
 
     def size_for(self, family: str, marker_id: int) -> float | None:
-        """The tag size for one marker, or None when none was given."""
+        """The tag size for one marker, or None when none was given.
+
+        Parameters
+        ----------
+        family : str
+        marker_id : int
+
+        Returns
+        -------
+        float or None
+            ``tag_sizes[(family, id)]``, else ``tag_sizes[id]``, else ``tag_size``.
+        """
         for key in ((family, marker_id), marker_id):
             if key in self.tag_sizes:
                 return self.tag_sizes[key]
@@ -136,6 +158,22 @@ class Detector:
 
         Returns detections sorted by family and id, with refined corners and, when a camera
         and a size are known, a pose.
+
+        Parameters
+        ----------
+        image : str, Path or ndarray
+            A file, or an image array (H, W), (H, W, 3) BGR or (H, W, 4) BGRA.
+
+        Returns
+        -------
+        list of Detection
+
+        Raises
+        ------
+        ImageError
+            If the file is missing, unreadable or not an image.
+        InvalidInputError
+            If the image does not have the camera's calibrated size.
         """
         return self.refine_and_pose([self.find_markers(image)])[0]
 
@@ -145,12 +183,30 @@ class Detector:
 
         A bad image raises for the call; ``posekit detect`` keeps the others (it uses
         :meth:`find_markers` per image, then :meth:`refine_and_pose`).
+
+        Parameters
+        ----------
+        images : sequence of str, Path or ndarray
+
+        Returns
+        -------
+        list of list of Detection
+            One list per image, in order.
         """
         return self.refine_and_pose([self.find_markers(image) for image in images])
 
     def find_markers(self, image: Any) -> Found:
         """The first half of :meth:`detect`: the image in gray, checked against the camera,
-        and the backend's detections (not refined, no pose)."""
+        and the backend's detections (not refined, no pose).
+
+        Parameters
+        ----------
+        image : str, Path or ndarray
+
+        Returns
+        -------
+        Found
+        """
         gray = to_gray(image)
         camera = self.camera_for(gray.shape[1], gray.shape[0])
         if camera is not None:
@@ -159,7 +215,18 @@ class Detector:
 
     def refine_and_pose(self, found: Sequence[Found]) -> list[list[Detection]]:
         """The second half of :meth:`detect`, for images from :meth:`find_markers`: corners
-        refined (all images' tags in one fit), poses, and the order."""
+        refined (all images' tags in one fit), poses, and the order.
+
+        Parameters
+        ----------
+        found : sequence of Found
+            From :meth:`find_markers`, of images of one camera.
+
+        Returns
+        -------
+        list of list of Detection
+            One list per image, as :meth:`detect` returns it.
+        """
         batch = [list(f.detections) for f in found]
         if self.refine and any(batch):
             # One lens for the fit: only a given camera has distortion (fov cameras have none).
@@ -223,6 +290,18 @@ def detect(
 
     Detectors are cached by their parameters, so calling this in a loop does not rebuild the
     backend each time.
+
+    Parameters
+    ----------
+    image : str, Path or ndarray
+        A file or an image array, as for :meth:`Detector.detect`.
+    families, backend, camera, tag_size, tag_sizes, refine, **options
+        As for :class:`Detector`.
+
+    Returns
+    -------
+    list of Detection
+        Sorted by family and id.
 
     Examples
     --------

@@ -72,7 +72,23 @@ class Detection:
     def with_corners(
         self, corners: FloatArray, *, refined: bool, covariance: FloatArray | None = None
     ) -> Detection:
-        """A copy with new corners (and the centre recomputed from them)."""
+        """A copy with new corners (and the centre recomputed from them).
+
+        Parameters
+        ----------
+        corners : array_like, shape (4, 2)
+            posekit's corner order and pixel convention.
+        refined : bool
+            Whether the corners come from the edge fit.
+        covariance : ndarray, shape (8, 8), optional
+            Their covariance (``corner_covariance``).
+
+        Returns
+        -------
+        Detection
+            Its ``pose`` is carried over as it was; pose it again (:meth:`with_pose`) after
+            changing the corners.
+        """
         corners = np.array(corners, dtype=np.float64).reshape(4, 2)
         return replace(
             self,
@@ -83,7 +99,16 @@ class Detection:
         )
 
     def with_pose(self, pose: TagPose | None) -> Detection:
-        """A copy with ``pose`` (the arrays, read-only, are shared rather than copied)."""
+        """A copy with ``pose`` (the arrays, read-only, are shared rather than copied).
+
+        Parameters
+        ----------
+        pose : TagPose or None
+
+        Returns
+        -------
+        Detection
+        """
         out = copy.copy(self)
         object.__setattr__(out, "pose", pose)
         return out

@@ -74,6 +74,25 @@ class Family:
         ``Dictionary.readDictionary``. The family is named ``name`` or the file's stem; its
         ids are the marker indices. Pass it wherever a family name goes
         (``Detector(families=[family])``); nothing is registered globally.
+
+        Parameters
+        ----------
+        path : str or Path
+            The dictionary file (YAML, JSON or XML, as ``cv2.FileStorage`` writes them).
+        name : str, optional
+            The family's name; by default the file's stem.
+
+        Returns
+        -------
+        Family
+            With ``dictionary`` set and ``width_at_border`` = ``markersize`` + 2.
+
+        Raises
+        ------
+        InvalidInputError
+            If the file does not exist.
+        PosekitError
+            If it is not an OpenCV dictionary; the message names the file.
         """
         file = Path(path)
         if not file.is_file():
@@ -119,7 +138,17 @@ class Family:
         return self.width_at_border - 2
 
     def cell_size(self, tag_size: float) -> float:
-        """Side of one cell in metres for a tag whose detection square is ``tag_size``."""
+        """Side of one cell in metres for a tag whose detection square is ``tag_size``.
+
+        Parameters
+        ----------
+        tag_size : float
+            Side of the detection square, metres.
+
+        Returns
+        -------
+        float
+        """
         return tag_size / self.width_at_border
 
 
@@ -180,7 +209,21 @@ _BY_LOWER = {name.lower(): name for name in FAMILIES} | {
 
 def get_family(name: str | Family) -> Family:
     """Look a family up by posekit's name or a common alias (case-insensitive); a
-    :class:`Family` (such as a custom dictionary's) is returned as it is."""
+    :class:`Family` (such as a custom dictionary's) is returned as it is.
+
+    Parameters
+    ----------
+    name : str or Family
+
+    Returns
+    -------
+    Family
+
+    Raises
+    ------
+    InvalidInputError
+        For a name posekit does not know; the message lists the known ones.
+    """
     if isinstance(name, Family):
         return name
     key = _BY_LOWER.get(str(name).lower())

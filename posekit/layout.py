@@ -48,7 +48,12 @@ class LayoutTag:
         return (self.family, self.id)
 
     def corners_world(self) -> FloatArray:
-        """The detection corners in world coordinates, posekit's corner order, (4, 3)."""
+        """The detection corners in world coordinates, posekit's corner order, (4, 3).
+
+        Returns
+        -------
+        ndarray, shape (4, 3)
+        """
         return self.tag2world.apply(tag_object_points(self.size))
 
 
@@ -89,7 +94,23 @@ class Layout:
 
     @classmethod
     def from_file(cls, path: str | Path) -> Layout:
-        """Read a layout from YAML (``.yaml``/``.yml``) or JSON (``.json``)."""
+        """Read a layout from YAML (``.yaml``/``.yml``) or JSON (``.json``).
+
+        Parameters
+        ----------
+        path : str or Path
+            posekit's layout format, an OpenCV board description or a WPILib field layout
+            (``docs/layouts.md``).
+
+        Returns
+        -------
+        Layout
+
+        Raises
+        ------
+        LayoutError
+            Naming the file, the tag and what was expected.
+        """
         from posekit.camera_files import load_tree
 
         file = Path(path)
@@ -107,6 +128,22 @@ class Layout:
 
         ``family`` and ``size`` at the top are defaults for the tags. Each tag gives ``center``
         and one of: ``nose`` and ``side`` (world points), ``quat_xyzw``, ``abdfgh``.
+
+        Parameters
+        ----------
+        data : mapping
+            As a layout file holds it (``docs/layouts.md``); ``{"board": {...}}`` and WPILib's
+            ``{"tags": ..., "field": ...}`` are read too.
+        source : str
+            What to call the mapping in error messages (the file it came from).
+
+        Returns
+        -------
+        Layout
+
+        Raises
+        ------
+        LayoutError
         """
         if isinstance(data, Mapping) and isinstance(data.get("board"), Mapping):
             return cls.from_board(**_board_arguments(data["board"], source), source=source)
@@ -150,6 +187,25 @@ class Layout:
         (``cv2.aruco.CharucoBoard(size, spacing, marker_length)``: squares across and down,
         the square's side). The world frame is the board's: origin at its top-left, x right,
         y down, z into the board. Marker ids start at ``first_id``.
+
+        Parameters
+        ----------
+        kind : {"grid", "charuco"}
+        family : str
+            The board's dictionary, a posekit family name.
+        size : (int, int)
+            Markers (grid) or squares (charuco) across and down.
+        marker_length : float
+            The markers' side, metres.
+        spacing : float
+            The gap between markers (grid) or the squares' side (charuco), metres.
+        first_id : int
+        source : str
+            What to call the board in error messages.
+
+        Returns
+        -------
+        Layout
         """
         fam = get_family(family)
         dictionary = opencv_dictionary(fam)
@@ -192,6 +248,21 @@ class Layout:
         for a tag upright and facing +x: its X is the face normal, Y the printed right, Z up.
         posekit's tag frame (x right, y up, z out of the face) is that frame's (Y, Z, X).
         The JSON carries neither family nor size: FRC's are tag36h11 and 6.5 in (0.1651 m).
+
+        Parameters
+        ----------
+        data : mapping
+            The parsed JSON.
+        family : str
+        size : float
+            The tags' family and side (metres), which the JSON does not carry.
+        source : str
+            What to call the layout in error messages.
+
+        Returns
+        -------
+        Layout
+            In WPILib's field frame.
         """
         tags: dict[TagKey, LayoutTag] = {}
         fam = get_family(family).name
@@ -219,7 +290,14 @@ class Layout:
         return cls(tags, source)
 
     def as_dict(self) -> dict[str, Any]:
-        """The layout as a mapping that :meth:`from_dict` reads back (centre, nose, side)."""
+        """The layout as a mapping that :meth:`from_dict` reads back (centre, nose, side).
+
+        Returns
+        -------
+        dict
+            ``{"tags": [{"family", "id", "size", "center", "nose", "side"}, ...]}`` (and the
+            bodies), JSON- and YAML-ready.
+        """
         out = []
         for tag in self:
             R, t = tag.tag2world.R, tag.tag2world.t

@@ -119,6 +119,21 @@ def locate_camera(
 ) -> CameraLocation:
     """``cam2world`` from every detection of a layout tag, jointly.
 
+    Parameters
+    ----------
+    detections : sequence of Detection
+        One image's detections; those of tags not in the layout are ignored.
+    camera : Camera
+    layout : Layout
+    inlier_rms_px : float
+        A tag whose corners reproject worse than this (RMS, pixels) under the solved pose is
+        dropped as moved or misdetected.
+
+    Returns
+    -------
+    CameraLocation
+        The pose, its covariance, the tags used and those dropped.
+
     Raises
     ------
     InvalidInputError
@@ -279,6 +294,11 @@ def body_orientation(
         The three tag centres in the body's frame, metres.
     camera : Camera, optional
         Needed with a shape: the tags' position covariances come from their corners.
+
+    Returns
+    -------
+    Orientation
+        The body's axes in the camera frame.
     """
     if body is not None:
         origin, nose, side = body.origin, body.nose, body.side

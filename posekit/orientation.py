@@ -346,6 +346,10 @@ class Orientation:
         side : array_like, shape (..., 3)
             ``S``: its component across ``D`` fixes ``e_y`` (eq. 40). Broadcasts with ``nose``.
 
+        Returns
+        -------
+        Orientation
+
         Raises
         ------
         InvalidInputError
@@ -380,6 +384,17 @@ class Orientation:
 
         An elevation outside [-90, 90] degrees is folded back (theta + 180, 180 - phi,
         psi + 180 give the same rotation) so that ``d >= 0``.
+
+        Parameters
+        ----------
+        theta, phi, psi : array_like
+            Heading, elevation and roll; they broadcast together.
+        degrees : bool
+            The angles are in degrees rather than radians.
+
+        Returns
+        -------
+        Orientation
         """
         names = ("theta", "phi", "psi")
         arrays = [
@@ -406,6 +421,19 @@ class Orientation:
 
         Each pair must be a unit complex number within 1e-6 and ``d >= 0``; the pairs are
         renormalised.
+
+        Parameters
+        ----------
+        p : array_like, shape (..., 6)
+
+        Returns
+        -------
+        Orientation
+
+        Raises
+        ------
+        InvalidInputError
+            If a pair is not a unit pair within 1e-6 or ``d < 0``.
         """
         arr = _check_vectors(p, "abdfgh", 6)
         pairs = arr.reshape(arr.shape[:-1] + (3, 2))
@@ -431,6 +459,14 @@ class Orientation:
     def from_matrix(cls, matrix: npt.ArrayLike) -> Orientation:
         """Orientation from rotation matrices, shape ``(..., 3, 3)`` (body to ground).
 
+        Parameters
+        ----------
+        matrix : array_like, shape (..., 3, 3)
+
+        Returns
+        -------
+        Orientation
+
         Raises
         ------
         InvalidInputError
@@ -443,7 +479,23 @@ class Orientation:
     @classmethod
     def from_quat(cls, quat: npt.ArrayLike, *, scalar_first: bool = False) -> Orientation:
         """Orientation from quaternions ``(x, y, z, w)``, or ``(w, x, y, z)`` with
-        ``scalar_first=True``; shape ``(..., 4)``. Quaternions are normalised."""
+        ``scalar_first=True``; shape ``(..., 4)``. Quaternions are normalised.
+
+        Parameters
+        ----------
+        quat : array_like, shape (..., 4)
+        scalar_first : bool
+            The scalar part comes first, ``(w, x, y, z)``.
+
+        Returns
+        -------
+        Orientation
+
+        Raises
+        ------
+        InvalidInputError
+            For a zero quaternion, a wrong shape, NaN or inf.
+        """
         arr = _check_vectors(quat, "quat", 4)
         bad = ~(np.sqrt((arr**2).sum(-1)) > 1e-12)
         if bad.any():
@@ -455,14 +507,35 @@ class Orientation:
 
     @classmethod
     def from_rotvec(cls, rotvec: npt.ArrayLike, *, degrees: bool = False) -> Orientation:
-        """Orientation from rotation vectors (axis times angle), shape ``(..., 3)``."""
+        """Orientation from rotation vectors (axis times angle), shape ``(..., 3)``.
+
+        Parameters
+        ----------
+        rotvec : array_like, shape (..., 3)
+        degrees : bool
+            The vectors' lengths are in degrees rather than radians.
+
+        Returns
+        -------
+        Orientation
+        """
         arr = _check_vectors(rotvec, "rotvec", 3)
         matrix = Rotation.from_rotvec(arr.reshape(-1, 3), degrees=degrees).as_matrix()
         return cls(_abdfgh_from_matrix(matrix.reshape(arr.shape[:-1] + (3, 3))), _private=True)
 
     @classmethod
     def identity(cls, num: int | None = None) -> Orientation:
-        """The identity orientation, or ``num`` of them."""
+        """The identity orientation, or ``num`` of them.
+
+        Parameters
+        ----------
+        num : int, optional
+            How many; one (a single orientation) by default.
+
+        Returns
+        -------
+        Orientation
+        """
         shape: tuple[int, ...] = () if num is None else (num,)
         out = np.zeros((6,) + shape)
         out[[0, 2, 4]] = 1.0
@@ -470,7 +543,19 @@ class Orientation:
 
     @classmethod
     def random(cls, num: int | None = None, *, rng: Any = None) -> Orientation:
-        """Uniformly distributed random orientations (seeded by ``rng``, as numpy's)."""
+        """Uniformly distributed random orientations (seeded by ``rng``, as numpy's).
+
+        Parameters
+        ----------
+        num : int, optional
+            How many; one (a single orientation) by default.
+        rng : int or numpy.random.Generator, optional
+            The seed or generator.
+
+        Returns
+        -------
+        Orientation
+        """
         generator = np.random.default_rng(rng)
         quat = generator.standard_normal((1 if num is None else num, 4))
         result = cls.from_quat(quat)
@@ -501,12 +586,21 @@ class Orientation:
 
         Column ``j`` is the body axis ``e_j`` in ground coordinates, so ``R @ p_body`` is the
         point in the ground frame.
+
+        Returns
+        -------
+        ndarray, shape (..., 3, 3)
         """
         return _matrix_from_abdfgh(self._p)
 
     def as_direction_frame(self) -> FloatArray:
         """The direction frame ``[d_x d_y d_z]`` (eq. 45), shape ``(..., 3, 3)``: the body
-        before its roll."""
+        before its roll.
+
+        Returns
+        -------
+        ndarray, shape (..., 3, 3)
+        """
         a, b, d, f = self._p[:4]
         zero = np.zeros_like(a)
         columns = [
@@ -520,6 +614,16 @@ class Orientation:
         """Heading theta, elevation phi and roll psi, shape ``(..., 3)``.
 
         theta and psi lie in (-180, 180], phi in [-90, 90] degrees.
+
+        Parameters
+        ----------
+        degrees : bool
+            Degrees rather than radians.
+
+        Returns
+        -------
+        ndarray, shape (..., 3)
+            ``(theta, phi, psi)``.
         """
         # (b, f, h) against (a, d, g): theta, phi, psi in one call
         angles = np.arctan2(self._p[1::2], self._p[0::2])
@@ -528,7 +632,17 @@ class Orientation:
         return np.rad2deg(angles) if degrees else angles
 
     def as_flight_angles(self, *, degrees: bool = False) -> FloatArray:
-        """Pitch, roll and yaw ``(phi, psi, -theta)`` (paper section 5b), shape ``(..., 3)``."""
+        """Pitch, roll and yaw ``(phi, psi, -theta)`` (paper section 5b), shape ``(..., 3)``.
+
+        Parameters
+        ----------
+        degrees : bool
+            Degrees rather than radians.
+
+        Returns
+        -------
+        ndarray, shape (..., 3)
+        """
         angles = self.as_angles(degrees=degrees)
         return np.stack([angles[..., 1], angles[..., 2], -angles[..., 0]], -1)
 
@@ -536,6 +650,17 @@ class Orientation:
         """Unit quaternions ``(x, y, z, w)``, or ``(w, x, y, z)`` with ``scalar_first=True``.
 
         With ``canonical=True`` (the default) the scalar part is ``>= 0``.
+
+        Parameters
+        ----------
+        scalar_first : bool
+            Put the scalar part first.
+        canonical : bool
+            Choose the sign that makes the scalar part non-negative.
+
+        Returns
+        -------
+        ndarray, shape (..., 4)
         """
         rot = Rotation.from_matrix(self.as_matrix().reshape(-1, 3, 3))
         quat = rot.as_quat(canonical=canonical, scalar_first=scalar_first)
@@ -543,22 +668,60 @@ class Orientation:
         return result
 
     def as_rotvec(self, *, degrees: bool = False) -> FloatArray:
-        """Rotation vectors (axis times angle, angle in [0, 180] degrees), shape ``(..., 3)``."""
+        """Rotation vectors (axis times angle, angle in [0, 180] degrees), shape ``(..., 3)``.
+
+        Parameters
+        ----------
+        degrees : bool
+            Lengths in degrees rather than radians.
+
+        Returns
+        -------
+        ndarray, shape (..., 3)
+        """
         rot = Rotation.from_matrix(self.as_matrix().reshape(-1, 3, 3))
         result: FloatArray = rot.as_rotvec(degrees=degrees).reshape(self.shape + (3,))
         return result
 
     def as_rotation(self) -> Rotation:
-        """The same orientation as a ``scipy.spatial.transform.Rotation``."""
+        """The same orientation as a ``scipy.spatial.transform.Rotation``.
+
+        Returns
+        -------
+        scipy.spatial.transform.Rotation
+        """
         return Rotation.from_matrix(self.as_matrix())
 
     def magnitude(self, *, degrees: bool = False) -> FloatArray:
-        """Rotation angle of each orientation, resolved down to 1e-16 rad."""
+        """Rotation angle of each orientation, resolved down to 1e-16 rad.
+
+        Parameters
+        ----------
+        degrees : bool
+            Degrees rather than radians.
+
+        Returns
+        -------
+        ndarray or float
+            Of the batch shape.
+        """
         angle = angle_between(self.as_matrix(), np.eye(3))
         return np.rad2deg(angle) if degrees else angle
 
     def angle_to(self, other: Orientation, *, degrees: bool = False) -> FloatArray:
-        """Angle of the rotation between ``self`` and ``other`` (chordal, exact for tiny angles)."""
+        """Angle of the rotation between ``self`` and ``other`` (chordal, exact for tiny angles).
+
+        Parameters
+        ----------
+        other : Orientation
+            Broadcasts with ``self``.
+        degrees : bool
+            Degrees rather than radians.
+
+        Returns
+        -------
+        ndarray or float
+        """
         angle = angle_between(self.as_matrix(), other.as_matrix())
         return np.rad2deg(angle) if degrees else angle
 
@@ -574,6 +737,10 @@ class Orientation:
             against the batch shape.
         inverse : bool
             Map ground coordinates to body coordinates instead.
+
+        Returns
+        -------
+        ndarray, shape (..., 3)
         """
         pts = check_trailing_shape(as_float_array(points, "points"), "points", (3,))
         matrix = self.as_matrix()
@@ -586,7 +753,12 @@ class Orientation:
         return batch
 
     def inv(self) -> Orientation:
-        """The inverse orientation (ground to body)."""
+        """The inverse orientation (ground to body).
+
+        Returns
+        -------
+        Orientation
+        """
         return Orientation(
             _abdfgh_from_matrix(np.swapaxes(self.as_matrix(), -1, -2)), _private=True
         )
@@ -600,7 +772,19 @@ class Orientation:
         )
 
     def approx_equal(self, other: Orientation, atol: float = 1e-12) -> npt.NDArray[np.bool_]:
-        """Whether the rotations agree to within ``atol`` radians."""
+        """Whether the rotations agree to within ``atol`` radians.
+
+        Parameters
+        ----------
+        other : Orientation
+        atol : float
+            Largest angle between them, radians.
+
+        Returns
+        -------
+        ndarray of bool
+            Of the batch shape.
+        """
         return np.asarray(self.angle_to(other) <= atol)
 
     # Container protocol ---------------------------------------------------------------------

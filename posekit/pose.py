@@ -174,6 +174,12 @@ def estimate_pose(detection: Detection, camera: Camera, tag_size: float) -> TagP
     tag_size : float
         Side of the detection square in metres (``docs/conventions.md``, "Tag size").
 
+    Returns
+    -------
+    TagPose
+        Both IPPE solutions (best first), the refined pose, ``ambiguity`` and the a..h
+        orientation checked against solvePnP's rotation.
+
     Raises
     ------
     InvalidInputError

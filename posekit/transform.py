@@ -63,7 +63,18 @@ class Transform:
 
     @classmethod
     def from_rvec_tvec(cls, rvec: npt.ArrayLike, tvec: npt.ArrayLike) -> Transform:
-        """From OpenCV's rotation vector and translation (``solvePnP``'s output)."""
+        """From OpenCV's rotation vector and translation (``solvePnP``'s output).
+
+        Parameters
+        ----------
+        rvec : array_like, shape (3,)
+            Rotation vector (axis times angle, radians).
+        tvec : array_like, shape (3,)
+
+        Returns
+        -------
+        Transform
+        """
         r = check_trailing_shape(as_float_array(rvec, "rvec").reshape(-1), "rvec", (3,))
         t = check_trailing_shape(np.array(as_float_array(tvec, "tvec")).reshape(-1), "tvec", (3,))
         check_finite(r, "rvec", 1)
@@ -73,7 +84,21 @@ class Transform:
 
     @classmethod
     def from_matrix(cls, matrix: npt.ArrayLike) -> Transform:
-        """From a 4x4 homogeneous matrix."""
+        """From a 4x4 homogeneous matrix.
+
+        Parameters
+        ----------
+        matrix : array_like, shape (4, 4)
+
+        Returns
+        -------
+        Transform
+
+        Raises
+        ------
+        InvalidInputError
+            If the matrix is not 4x4 or its rotation block is not a rotation.
+        """
         m = np.asarray(matrix, dtype=np.float64)
         if m.shape != (4, 4):
             raise InvalidInputError(f"Expected matrix to have shape (4, 4), got {m.shape}.")
@@ -81,10 +106,21 @@ class Transform:
 
     @classmethod
     def identity(cls) -> Transform:
+        """The transform that maps every point to itself.
+
+        Returns
+        -------
+        Transform
+        """
         return cls(np.eye(3), np.zeros(3))
 
     def inv(self) -> Transform:
-        """The inverse: ``tag2cam.inv()`` is ``cam2tag``."""
+        """The inverse: ``tag2cam.inv()`` is ``cam2tag``.
+
+        Returns
+        -------
+        Transform
+        """
         return Transform._of(self.R.T.copy(), -self.R.T @ self.t)
 
     def __mul__(self, other: Transform) -> Transform:
@@ -94,13 +130,27 @@ class Transform:
         return Transform._of(self.R @ other.R, self.R @ other.t + self.t)
 
     def apply(self, points: npt.ArrayLike) -> FloatArray:
-        """Map points ``(..., 3)`` from the source frame to the target frame."""
+        """Map points ``(..., 3)`` from the source frame to the target frame.
+
+        Parameters
+        ----------
+        points : array_like, shape (..., 3)
+
+        Returns
+        -------
+        ndarray, shape (..., 3)
+        """
         pts = check_trailing_shape(as_float_array(points, "points"), "points", (3,))
         result: FloatArray = pts @ self.R.T + self.t
         return result
 
     def as_matrix(self) -> FloatArray:
-        """4x4 homogeneous matrix."""
+        """4x4 homogeneous matrix.
+
+        Returns
+        -------
+        ndarray, shape (4, 4)
+        """
         m = np.eye(4)
         m[:3, :3] = self.R
         m[:3, 3] = self.t

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import doctest
 import importlib
+import inspect
 import pkgutil
 from pathlib import Path
+from typing import Any
 
 import cv2
 import pytest
@@ -52,3 +54,30 @@ def test_docstrings_do_hold_examples() -> None:
         for m in MODULES
     )
     assert attempted >= 9
+
+
+def _public_callables() -> list[tuple[str, object]]:
+    out: list[tuple[str, object]] = []
+    for name in posekit.__all__:
+        obj = getattr(posekit, name)
+        if inspect.isfunction(obj):
+            out.append((name, obj))
+        elif inspect.isclass(obj) and obj.__module__.startswith("posekit"):
+            for attr, value in vars(obj).items():
+                function = getattr(value, "__func__", value)  # classmethods, staticmethods
+                if not attr.startswith("_") and inspect.isfunction(function):
+                    out.append((f"{name}.{attr}", function))
+    return out
+
+
+@pytest.mark.parametrize(("name", "function"), _public_callables())
+def test_every_public_function_documents_its_parameters_and_result(
+    name: str, function: Any
+) -> None:
+    doc = inspect.getdoc(function) or ""
+    signature = inspect.signature(function)
+    takes = [p for p in signature.parameters if p not in ("self", "cls")]
+    if takes:
+        assert "Parameters\n----------" in doc, name
+    if signature.return_annotation not in (None, "None", inspect.Signature.empty):
+        assert "Returns\n-------" in doc, name
