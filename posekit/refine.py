@@ -20,6 +20,7 @@ from __future__ import annotations
 import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -68,6 +69,15 @@ class EdgeFit:
     covariance: FloatArray | None = None
 
 
+class _Band(NamedTuple):
+    """The pixels of a band around each of E segments, flat over all P pixels."""
+
+    coords: FloatArray  # (P, 2) ideal coordinates
+    values: FloatArray  # (P,) intensities
+    edge: npt.NDArray[np.intp]  # (P,) the segment of each pixel, sorted
+    tau: FloatArray  # (P,) position along the segment, -1 at p to 1 at q
+
+
 def _band(
     grays: Sequence[npt.NDArray[np.generic]],
     image: npt.NDArray[np.intp],
@@ -76,7 +86,7 @@ def _band(
     width: FloatArray,
     margin: FloatArray,
     camera: Camera | None,
-) -> tuple[FloatArray, FloatArray, npt.NDArray[np.intp], FloatArray]:
+) -> _Band:
     """Pixels near each segment p_e q_e (E segments, ideal coordinates) of image ``image[e]``.
 
     Pixels are enumerated in the image along the segment's major axis, a run of rows (or
@@ -169,7 +179,7 @@ def _band(
     for i, gray in enumerate(grays):
         part = slice(bounds[i], bounds[i + 1])
         values[part] = gray.reshape(-1)[flat[part]]
-    return np.stack([x[keep], y[keep]], -1), values, edge, 2.0 * tau[keep] - 1.0
+    return _Band(np.stack([x[keep], y[keep]], -1), values, edge, 2.0 * tau[keep] - 1.0)
 
 
 def _gauss_cdf(z: Float32Array) -> Float32Array:
@@ -200,184 +210,242 @@ def _gauss_pdf(z: Float32Array, cdf: Float32Array) -> Float32Array:
     return out
 
 
-def _fit_edges(
-    coords: FloatArray,
-    values: FloatArray,
-    edge: npt.NDArray[np.intp],
-    tau: FloatArray,
-    normal: FloatArray,
-    rho: FloatArray,
-    scale: FloatArray,
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, npt.NDArray[np.bool_], FloatArray]:
-    """Batched damped Gauss-Newton fit of ``A(tau) + B(tau) Phi((n.x - rho) / s)`` for E edges.
+class _Layout(NamedTuple):
+    """Pixels of E edges laid out in blocks of ``_BLOCK``, each block of one edge, so that the
+    normal equations are one batched matrix product per iteration (padding wastes little)."""
 
-    Pixels come flat (P of them, ``edge`` telling whose they are, sorted). They are laid out
-    in blocks of ``_BLOCK`` pixels, each block of one edge, so that padding wastes little and
-    the normal equations are one batched matrix product per iteration, summed over each
-    edge's blocks. The per-pixel work is in float32 (coordinates are taken about each band's
-    mean point, so float32 resolves 1e-5 px); parameters, sums and the solve are float64.
-    The levels vary linearly along the edge (``A = A0 + A1 tau``, ``B = B0 + B1 tau``): a
-    lighting gradient would otherwise tilt the fitted line. ``normal`` points out of the tag;
-    ``scale`` (E,) is ideal pixels per image pixel across each edge, for the limits that are
-    set in image pixels. Returns normals (E, 2), rho (E,), s (E,) in ideal pixels, B0 (E,),
-    which fits are usable, and the covariance (E, 2, 2) of each line's (angle, rho).
-    """
-    n_edges = len(rho)
-    counts = np.bincount(edge, minlength=n_edges)
-    blocks = np.maximum(-(-counts // _BLOCK), 1)  # at least one (then empty) block per edge
-    first_block = np.concatenate([[0], np.cumsum(blocks)[:-1]])
-    first_pixel = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    within = np.arange(len(edge)) - first_pixel[edge]
-    dest = first_block[edge] * _BLOCK + within  # each pixel's place in the padded layout
-    n_blocks = int(blocks.sum())
-    owner = np.repeat(np.arange(n_edges), blocks)  # the edge of each block
+    counts: npt.NDArray[np.intp]  # (E,) pixels per edge
+    blocks: npt.NDArray[np.intp]  # (E,) blocks per edge, at least one
+    first_block: npt.NDArray[np.intp]  # (E,)
+    first_pixel: npt.NDArray[np.intp]  # (E,) in the flat pixel order
+    owner: npt.NDArray[np.intp]  # (n_blocks,) the edge of each block
+    dest: npt.NDArray[np.intp]  # (P,) each pixel's place in the padded arrays
 
-    def to_edges(x: npt.NDArray[np.floating]) -> FloatArray:
-        """Sums over each edge's blocks of per-block rows ``x`` (n_blocks, ...), in float64."""
-        return np.add.reduceat(x.astype(np.float64), first_block, axis=0)
+    @classmethod
+    def of(cls, edge: npt.NDArray[np.intp], n_edges: int) -> _Layout:
+        counts = np.bincount(edge, minlength=n_edges)
+        blocks = np.maximum(-(-counts // _BLOCK), 1)
+        first_block = np.concatenate([[0], np.cumsum(blocks)[:-1]])
+        first_pixel = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        within = np.arange(len(edge)) - first_pixel[edge]
+        dest = first_block[edge] * _BLOCK + within
+        owner = np.repeat(np.arange(n_edges), blocks)
+        return cls(counts, blocks, first_block, first_pixel, owner, dest)
 
-    def per_edge(x: npt.NDArray[np.generic]) -> FloatArray:
+    def per_edge(self, x: npt.NDArray[np.generic]) -> FloatArray:
         """Sums over each edge's pixels of per-pixel rows ``x`` (P, k); 0 for no pixels."""
         rows = np.concatenate([x.astype(np.float64), np.zeros((1, x.shape[1]))])
-        out: FloatArray = np.add.reduceat(rows, first_pixel, axis=0)
-        out[counts == 0] = 0.0
+        out: FloatArray = np.add.reduceat(rows, self.first_pixel, axis=0)
+        out[self.counts == 0] = 0.0
         return out
 
-    # Work about each band's mean point: better conditioned; rho is moved back at the end.
-    safe_counts = np.maximum(counts, 1)
-    origin = per_edge(coords) / safe_counts[:, None]
-    rel_x, rel_y = coords[:, 0] - origin[edge, 0], coords[:, 1] - origin[edge, 1]
-    rho = rho - (normal * origin).sum(-1)
-    signed = rel_x * normal[edge, 0] + rel_y * normal[edge, 1] - rho[edge]
-    # Start the levels from the pixels clear of the blurred step, where there are some.
-    clearance = (_LEVEL_CLEARANCE_PX * scale)[edge]
-    far_in, far_out = signed < -clearance, signed > clearance
-    n_out, k_in, k_out = per_edge(np.stack([signed > 0, far_in, far_out], -1)).T
-    n_in = counts - n_out
-    enough = (n_in >= 3) & (n_out >= 3) & (counts >= _MIN_PIXELS)
-    far_in |= (signed <= 0) & (k_in < 3)[edge]
-    far_out |= (signed > 0) & (k_out < 3)[edge]
-    sum_in, sum_out, n_far_in, n_far_out = per_edge(
-        np.stack([values * far_in, values * far_out, far_in, far_out], -1)
-    ).T
-    A = sum_in / np.maximum(n_far_in, 1)
-    B = sum_out / np.maximum(n_far_out, 1) - A
-    # The per-pixel arrays, padded to blocks (n_blocks, _BLOCK), in float32.
-    padded = np.zeros((5, n_blocks * _BLOCK), np.float32)
-    padded[0, dest] = 1.0
-    for k, x in enumerate((values, tau, rel_x, rel_y), start=1):
-        padded[k, dest] = x
-    mask, values_p, tau_p, cx, cy = padded.reshape(5, n_blocks, _BLOCK)
-    # The band's reach from its mean point, for the stop test.
-    extent = np.sqrt(
-        np.maximum.reduceat((cx * cx + cy * cy).max(1), first_block).astype(np.float64)
-    )
-    zero = np.zeros(n_edges)
-    # alpha, rho, A0, A1, B0, B1, s
-    params = np.stack(
-        [np.arctan2(normal[:, 1], normal[:, 0]), rho, A, zero, B, zero, _BLUR_START_PX * scale],
-        -1,
-    )
-    lam = np.full(n_edges, 1e-3)
+    def padded(self, *columns: FloatArray) -> Float32Array:
+        """(1 + k, n_blocks, _BLOCK) float32: a mask of real pixels, then each column."""
+        out = np.zeros((1 + len(columns), len(self.owner) * _BLOCK), np.float32)
+        out[0, self.dest] = 1.0
+        for k, x in enumerate(columns, start=1):
+            out[k, self.dest] = x
+        return out.reshape(1 + len(columns), len(self.owner), _BLOCK)
 
-    def evaluate(
-        pr: FloatArray,
-    ) -> tuple[Float32Array, Float32Array, Float32Array, FloatArray]:
-        pb = pr[owner].astype(np.float32)
-        z = cx * np.cos(pb[:, :1]) + cy * np.sin(pb[:, :1]) - pb[:, 1:2]
-        z /= np.maximum(pb[:, 6:7], _F(1e-3))
-        cdf = _gauss_cdf(z)
-        residual = (
-            values_p - pb[:, 2:3] - pb[:, 3:4] * tau_p - (pb[:, 4:5] + pb[:, 5:6] * tau_p) * cdf
-        )
-        residual *= mask
-        cost = to_edges(np.einsum("ij,ij->i", residual, residual, dtype=np.float64))
-        return residual, z, cdf, cost
 
-    residual, z, cdf, cost = evaluate(params)
-    eye = np.eye(7)
-    diagonal = np.arange(7)
-    J = np.empty((n_blocks, 7, _BLOCK), np.float32)
-    J[:, 2] = mask  # d model / d A0
-    J[:, 3] = tau_p  # d model / d A1 (tau is 0 in the padding)
-    # An edge stops once converged, whatever the others do: its fit does not depend on the
-    # edges it is batched with (other tags, other images). Converged edges leave the arrays.
+class _Pixels(NamedTuple):
+    """The per-pixel arrays of the edges still being fitted, padded to blocks, float32."""
+
+    mask: Float32Array
+    values: Float32Array
+    tau: Float32Array
+    x: Float32Array  # about each band's mean point
+    y: Float32Array
+
+    def take(self, blocks: npt.NDArray[np.bool_]) -> _Pixels:
+        return _Pixels(*(a[blocks] for a in self))
+
+
+class _State(NamedTuple):
+    """The model at the current parameters, per padded pixel, and its cost per edge."""
+
+    residual: Float32Array
+    z: Float32Array
+    cdf: Float32Array
+    cost: FloatArray
+
+    def take(self, blocks: npt.NDArray[np.bool_], edges: npt.NDArray[np.bool_]) -> _State:
+        return _State(self.residual[blocks], self.z[blocks], self.cdf[blocks], self.cost[edges])
+
+
+class _Fit(NamedTuple):
+    """Each edge's fitted line ``normal . x = rho`` and what the fit says of it."""
+
+    normal: FloatArray  # (E, 2), out of the tag
+    rho: FloatArray  # (E,)
+    blur: FloatArray  # (E,) edge width s, ideal pixels
+    contrast: FloatArray  # (E,) step height B0
+    ok: npt.NDArray[np.bool_]  # (E,) usable
+    line_cov: FloatArray  # (E, 2, 2) of (angle, rho)
+
+
+#: Parameters of the edge model, in this order.
+_ALPHA, _RHO, _A0, _A1, _B0, _B1, _S = range(7)
+#: Levenberg-Marquardt damping: start, floor, and the factor it moves by per step.
+_DAMPING_START = 1e-3
+_DAMPING_FLOOR = 1e-9
+_DAMPING_FACTOR = 10.0
+#: Added to the damped diagonal, so that an edge with a flat direction still solves.
+_JITTER = 1e-9
+#: Smallest edge width (ideal pixels) a step may reach; the model divides by it.
+_MIN_STEP_BLUR = 0.05
+#: A fitted side counts when its step is at least this many grey levels and the residual RMS
+#: at most this share of the step.
+_MIN_CONTRAST = 20.0
+_MAX_RMS_SHARE = 0.2
+#: Drop converged edges from the arrays once this share of them has converged.
+_COMPACT_SHARE = 0.25
+
+
+def _evaluate(
+    params: FloatArray,
+    owner: npt.NDArray[np.intp],
+    first_block: npt.NDArray[np.intp],
+    px: _Pixels,
+) -> _State:
+    """The model ``A0 + A1 tau + (B0 + B1 tau) Phi((n . x - rho) / s)`` against the pixels."""
+    pb = params[owner].astype(np.float32)
+    z = px.x * np.cos(pb[:, _ALPHA : _ALPHA + 1]) + px.y * np.sin(pb[:, _ALPHA : _ALPHA + 1])
+    z -= pb[:, _RHO : _RHO + 1]
+    z /= np.maximum(pb[:, _S : _S + 1], _F(1e-3))
+    cdf = _gauss_cdf(z)
+    residual = (
+        px.values
+        - pb[:, _A0 : _A0 + 1]
+        - pb[:, _A1 : _A1 + 1] * px.tau
+        - (pb[:, _B0 : _B0 + 1] + pb[:, _B1 : _B1 + 1] * px.tau) * cdf
+    )
+    residual *= px.mask
+    squares = np.einsum("ij,ij->i", residual, residual, dtype=np.float64)
+    return _State(residual, z, cdf, np.add.reduceat(squares, first_block, axis=0))
+
+
+def _jacobian(
+    params: FloatArray, owner: npt.NDArray[np.intp], px: _Pixels, state: _State, J: Float32Array
+) -> None:
+    """The model's derivatives by the 7 parameters, into ``J`` (n_blocks, 7, _BLOCK); the
+    rows of A0 and A1 (the mask and tau) are constant and already there."""
+    pb = params[owner].astype(np.float32)
+    alpha = pb[:, _ALPHA : _ALPHA + 1]
+    g = _gauss_pdf(state.z, state.cdf)
+    g *= pb[:, _B0 : _B0 + 1] + pb[:, _B1 : _B1 + 1] * px.tau
+    g *= px.mask / pb[:, _S : _S + 1]
+    np.multiply(g, px.y * np.cos(alpha) - px.x * np.sin(alpha), out=J[:, _ALPHA])
+    np.negative(g, out=J[:, _RHO])
+    np.multiply(state.cdf, px.mask, out=J[:, _B0])
+    np.multiply(px.tau, J[:, _B0], out=J[:, _B1])
+    np.multiply(J[:, _RHO], state.z, out=J[:, _S])
+
+
+def _gauss_newton(
+    params: FloatArray, layout: _Layout, px: _Pixels, extent: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Damped Gauss-Newton (Levenberg-Marquardt) over all edges at once, each edge stopping
+    once its line moves less than ``_TOLERANCE_PX`` over its band, whatever the others do:
+    an edge's fit does not depend on the edges it is batched with. Converged edges leave the
+    arrays. Returns the parameters (E, 7), cost (E,) and normal matrices (E, 7, 7)."""
+    n_edges = len(params)
+    owner, blocks, first_block = layout.owner, layout.blocks, layout.first_block
+    state = _evaluate(params, owner, first_block, px)
+    J = np.empty((len(owner), 7, _BLOCK), np.float32)
+    J[:, _A0] = px.mask
+    J[:, _A1] = px.tau
+    lam = np.full(n_edges, _DAMPING_START)
     done = np.zeros(n_edges, dtype=bool)
     active = np.arange(n_edges)  # the edges still in the arrays
-    params_all, cost_all = params.copy(), cost.copy()
+    params_all, cost_all = params.copy(), state.cost.copy()
     JtJ_all = np.full((n_edges, 7, 7), np.nan)
+    eye = np.eye(7)
+    diagonal = np.arange(7)
     for _ in range(_ITERATIONS):
-        if done.sum() * 4 >= len(done):  # a quarter or more converged: drop them
-            params_all[active], cost_all[active] = params, cost
-            keep, keep_blocks = ~done, ~done[owner]
+        if done.sum() >= _COMPACT_SHARE * len(done):
+            params_all[active], cost_all[active] = params, state.cost
+            keep = ~done
+            keep_blocks = keep[owner]
             active = active[keep]
-            params, cost, lam, extent, done = (
-                params[keep],
-                cost[keep],
-                lam[keep],
-                extent[keep],
-                done[keep],
-            )
-            cx, cy, values_p, tau_p, mask = (
-                a[keep_blocks] for a in (cx, cy, values_p, tau_p, mask)
-            )
-            residual, z, cdf, J = (
-                residual[keep_blocks],
-                z[keep_blocks],
-                cdf[keep_blocks],
-                J[keep_blocks],
-            )
+            params, lam, extent, done = params[keep], lam[keep], extent[keep], done[keep]
+            px, state, J = px.take(keep_blocks), state.take(keep_blocks, keep), J[keep_blocks]
             owner = np.repeat(np.arange(len(active)), blocks[active])
             first_block = np.concatenate([[0], np.cumsum(blocks[active])[:-1]])
-        pb = params[owner].astype(np.float32)
-        g = _gauss_pdf(z, cdf)
-        g *= pb[:, 4:5] + pb[:, 5:6] * tau_p
-        g *= mask / pb[:, 6:7]
-        np.multiply(g, cy * np.cos(pb[:, :1]) - cx * np.sin(pb[:, :1]), out=J[:, 0])  # d alpha
-        np.negative(g, out=J[:, 1])  # d model / d rho
-        np.multiply(cdf, mask, out=J[:, 4])  # d model / d B0
-        np.multiply(tau_p, J[:, 4], out=J[:, 5])  # d model / d B1
-        np.multiply(J[:, 1], z, out=J[:, 6])  # d model / d s
+        _jacobian(params, owner, px, state, J)
         JtJ_blocks = np.matmul(J, np.ascontiguousarray(J.transpose(0, 2, 1)))
-        Jtr_blocks = np.matmul(J, residual[:, :, None])
-        JtJ = to_edges(JtJ_blocks.reshape(len(owner), 49)).reshape(-1, 7, 7)
+        Jtr_blocks = np.matmul(J, state.residual[:, :, None])
+        JtJ = np.add.reduceat(
+            JtJ_blocks.reshape(len(owner), 49).astype(np.float64), first_block, axis=0
+        ).reshape(-1, 7, 7)
         JtJ_all[active] = JtJ
-        Jtr = to_edges(Jtr_blocks.reshape(len(owner), 7))
-        diag = JtJ[:, diagonal, diagonal]
-        damped = JtJ + (lam[:, None] * diag + 1e-9)[:, :, None] * eye
+        Jtr = np.add.reduceat(Jtr_blocks.reshape(len(owner), 7).astype(np.float64), first_block, 0)
+        damped = JtJ + (lam[:, None] * JtJ[:, diagonal, diagonal] + _JITTER)[:, :, None] * eye
         try:
             step = np.linalg.solve(damped, Jtr[:, :, None])[:, :, 0]
         except np.linalg.LinAlgError:
             break
         step[done] = 0.0
         trial = params + step
-        r_t, z_t, cdf_t, cost_t = evaluate(trial)
-        better = (cost_t < cost) & (trial[:, 6] > 0.05) & np.isfinite(cost_t)
+        tried = _evaluate(trial, owner, first_block, px)
+        better = (tried.cost < state.cost) & (trial[:, _S] > _MIN_STEP_BLUR)
+        better &= np.isfinite(tried.cost)
         if (better | done).all():  # the common case: no merging (a done edge's trial is itself)
-            params, residual, z, cdf, cost = trial, r_t, z_t, cdf_t, cost_t
+            params, state = trial, tried
         else:
             params = np.where(better[:, None], trial, params)
             take = better[owner][:, None]
-            residual = np.where(take, r_t, residual)
-            z = np.where(take, z_t, z)
-            cdf = np.where(take, cdf_t, cdf)
-            cost = np.where(better, cost_t, cost)
-        lam = np.where(better, np.maximum(lam / 10.0, 1e-9), lam * 10.0)
+            state = _State(
+                np.where(take, tried.residual, state.residual),
+                np.where(take, tried.z, state.z),
+                np.where(take, tried.cdf, state.cdf),
+                np.where(better, tried.cost, state.cost),
+            )
+        lam = np.where(
+            better, np.maximum(lam / _DAMPING_FACTOR, _DAMPING_FLOOR), lam * _DAMPING_FACTOR
+        )
         # Converged: the line moves by less than the tolerance over its band (a rejected step
         # of a converged edge is as small, so it counts too).
-        done |= (np.abs(step[:, 1]) + np.abs(step[:, 0]) * extent) < _TOLERANCE_PX
+        done |= (np.abs(step[:, _RHO]) + np.abs(step[:, _ALPHA]) * extent) < _TOLERANCE_PX
         if done.all():
             break
-    params_all[active], cost_all[active] = params, cost
-    params, cost, JtJ = params_all, cost_all, JtJ_all
-    n = np.stack([np.cos(params[:, 0]), np.sin(params[:, 0])], -1)
-    ok = enough & np.isfinite(params).all(1)
-    rms = np.sqrt(cost / safe_counts)
-    blur = params[:, 6] / scale
-    ok &= (blur > _BLUR_RANGE[0]) & (blur < _BLUR_RANGE[1])
-    ok &= (np.abs(params[:, 4]) > 20.0) & (rms < 0.2 * np.abs(params[:, 4]))
-    # Covariance of (alpha, rho) from the normal equations and the pixel residual variance;
-    # rho is moved back from the band's mean point: d rho = d rho' + (dn/dalpha . origin).
+    params_all[active], cost_all[active] = params, state.cost
+    return params_all, cost_all, JtJ_all
+
+
+def _start(
+    layout: _Layout,
+    values: FloatArray,
+    edge: npt.NDArray[np.intp],
+    signed: FloatArray,
+    clearance: FloatArray,
+) -> tuple[FloatArray, FloatArray, npt.NDArray[np.bool_]]:
+    """Start levels A (inside) and B (the step) from the pixels clear of the blurred step,
+    where there are some, and which edges have pixels enough on both sides to be fitted."""
+    counts = layout.counts
+    far_in, far_out = signed < -clearance, signed > clearance
+    n_out, k_in, k_out = layout.per_edge(np.stack([signed > 0, far_in, far_out], -1)).T
+    enough = (counts - n_out >= 3) & (n_out >= 3) & (counts >= _MIN_PIXELS)
+    far_in |= (signed <= 0) & (k_in < 3)[edge]
+    far_out |= (signed > 0) & (k_out < 3)[edge]
+    sum_in, sum_out, n_far_in, n_far_out = layout.per_edge(
+        np.stack([values * far_in, values * far_out, far_in, far_out], -1)
+    ).T
+    A = sum_in / np.maximum(n_far_in, 1)
+    B = sum_out / np.maximum(n_far_out, 1) - A
+    return A, B, enough
+
+
+def _line_covariance(
+    JtJ: FloatArray,
+    cost: FloatArray,
+    counts: npt.NDArray[np.intp],
+    normal: FloatArray,
+    origin: FloatArray,
+) -> FloatArray:
+    """Covariance (E, 2, 2) of each line's (angle, rho) from the normal equations and the
+    pixel residual variance; rho moved back from the band's mean point to the origin:
+    d rho = d rho' + (dn/dalpha . origin) d alpha."""
     variance = cost / np.maximum(counts - 7, 1)
     with np.errstate(all="ignore"):
         try:
@@ -385,13 +453,57 @@ def _fit_edges(
         except np.linalg.LinAlgError:  # a degenerate edge; its fit is refused anyway
             inverse = np.linalg.pinv(JtJ)[:, :2, :2]
         inverse *= variance[:, None, None]
-    lever = (np.stack([-n[:, 1], n[:, 0]], -1) * origin).sum(-1)
-    move = np.zeros((n_edges, 2, 2))
+    lever = (np.stack([-normal[:, 1], normal[:, 0]], -1) * origin).sum(-1)
+    move = np.zeros((len(cost), 2, 2))
     move[:, 0, 0] = move[:, 1, 1] = 1.0
     move[:, 1, 0] = lever
-    line_cov = move @ inverse @ move.transpose(0, 2, 1)
+    result: FloatArray = move @ inverse @ move.transpose(0, 2, 1)
+    return result
+
+
+def _fit_edges(band: _Band, normal: FloatArray, rho: FloatArray, scale: FloatArray) -> _Fit:
+    """Batched fit of ``A(tau) + B(tau) Phi((n.x - rho) / s)`` to the pixels of E edges.
+
+    Pixels come flat (``band.edge`` telling whose they are, sorted). The per-pixel work is in
+    float32 (coordinates are taken about each band's mean point, so float32 resolves 1e-5 px);
+    parameters, sums and the solve are float64. The levels vary linearly along the edge
+    (``A = A0 + A1 tau``, ``B = B0 + B1 tau``): a lighting gradient would otherwise tilt the
+    fitted line. ``normal`` points out of the tag; ``scale`` (E,) is ideal pixels per image
+    pixel across each edge, for the limits that are set in image pixels.
+    """
+    n_edges = len(rho)
+    layout = _Layout.of(band.edge, n_edges)
+    safe_counts = np.maximum(layout.counts, 1)
+    # Work about each band's mean point: better conditioned; rho is moved back at the end.
+    origin = layout.per_edge(band.coords) / safe_counts[:, None]
+    rel_x = band.coords[:, 0] - origin[band.edge, 0]
+    rel_y = band.coords[:, 1] - origin[band.edge, 1]
+    rho = rho - (normal * origin).sum(-1)
+    signed = rel_x * normal[band.edge, 0] + rel_y * normal[band.edge, 1] - rho[band.edge]
+    clearance = (_LEVEL_CLEARANCE_PX * scale)[band.edge]
+    A, B, enough = _start(layout, band.values, band.edge, signed, clearance)
+    px = _Pixels(*layout.padded(band.values, band.tau, rel_x, rel_y))
+    # The band's reach from its mean point, for the stop test.
+    extent = np.sqrt(
+        np.maximum.reduceat((px.x * px.x + px.y * px.y).max(1), layout.first_block).astype(
+            np.float64
+        )
+    )
+    zero = np.zeros(n_edges)
+    start = [np.arctan2(normal[:, 1], normal[:, 0]), rho, A, zero, B, zero, _BLUR_START_PX * scale]
+    params, cost, JtJ = _gauss_newton(np.stack(start, -1), layout, px, extent)
+    n = np.stack([np.cos(params[:, _ALPHA]), np.sin(params[:, _ALPHA])], -1)
+    rms = np.sqrt(cost / safe_counts)
+    blur = params[:, _S] / scale
+    contrast = np.abs(params[:, _B0])
+    ok = enough & np.isfinite(params).all(1)
+    ok &= (blur > _BLUR_RANGE[0]) & (blur < _BLUR_RANGE[1])
+    ok &= (contrast > _MIN_CONTRAST) & (rms < _MAX_RMS_SHARE * contrast)
+    line_cov = _line_covariance(JtJ, cost, layout.counts, n, origin)
     ok &= np.isfinite(line_cov).all(axis=(1, 2))
-    return n, params[:, 1] + (n * origin).sum(-1), params[:, 6], params[:, 4], ok, line_cov
+    return _Fit(
+        n, params[:, _RHO] + (n * origin).sum(-1), params[:, _S], params[:, _B0], ok, line_cov
+    )
 
 
 def _scale_across(quads: FloatArray, camera: Camera | None) -> FloatArray:
@@ -484,7 +596,7 @@ def refine_quads_many(
     q = np.roll(ideal, -1, axis=1).reshape(-1, 2)
     margin = 0.5 * edge_width + scale
     image = np.repeat(np.arange(len(sizes)), 4 * np.asarray(sizes, dtype=np.intp))
-    coords, values, edge, tau = _band(grays, image, p, q, edge_width, margin, use_camera)
+    band = _band(grays, image, p, q, edge_width, margin, use_camera)
     along = q - p
     normal = np.stack([along[:, 1], -along[:, 0]], -1) / np.linalg.norm(along, axis=1)[:, None]
     rho = (normal * p).sum(-1)
@@ -492,23 +604,23 @@ def refine_quads_many(
     inward = (normal * centre).sum(-1) - rho > 0
     normal = np.where(inward[:, None], -normal, normal)
     rho = np.where(inward, -rho, rho)
-    fit = _fit_edges(coords, values, edge, tau, normal, rho, scale)
-    n_fit, rho_fit, blur, contrast, ok, line_cov = fit
-    blur = (blur / scale).reshape(-1, 4)  # image pixels
-    contrast = contrast.reshape(-1, 4)
-
-    n_fit = n_fit.reshape(-1, 4, 2)
-    refined = _intersect(n_fit, rho_fit.reshape(-1, 4))
+    fit = _fit_edges(band, normal, rho, scale)
+    blur = (fit.blur / scale).reshape(-1, 4)  # image pixels
+    contrast = fit.contrast.reshape(-1, 4)
+    n_fit = fit.normal.reshape(-1, 4, 2)
+    refined = _intersect(n_fit, fit.rho.reshape(-1, 4))
     # Near-parallel sides meet nowhere; judged here, before a lens map hides the NaN.
     finite = np.isfinite(refined).all(axis=(1, 2))
     ideal_corners = np.nan_to_num(refined)
-    corner_cov = _corner_covariance(n_fit, ideal_corners, line_cov.reshape(-1, 4, 2, 2))
+    corner_cov = _corner_covariance(n_fit, ideal_corners, fit.line_cov.reshape(-1, 4, 2, 2))
     if use_camera is not None:
         refined = use_camera.distort_points(ideal_corners)
         J = corners_jacobian(use_camera.distort_points, ideal_corners)  # (T, 8, 8)
         corner_cov = J @ corner_cov @ J.transpose(0, 2, 1)
     shift = np.linalg.norm(refined - quads, axis=2).max(axis=1)
-    good = ok.reshape(-1, 4).all(axis=1) & (cell_px >= MIN_CELL_PX) & finite & (shift <= max_shift)
+    good = (
+        fit.ok.reshape(-1, 4).all(axis=1) & (cell_px >= MIN_CELL_PX) & finite & (shift <= max_shift)
+    )
     fits = [
         EdgeFit(
             refined[i].copy() if good[i] else quads[i].copy(),
