@@ -116,6 +116,9 @@ class Summary:
     range_p95: float
     flips: int
     agreement_max: float
+    #: Tags whose pose is flagged ambiguous, and flipped poses that are not flagged.
+    flagged: int = 0
+    flips_unflagged: int = 0
     extra: dict[str, float] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, float]:
@@ -131,9 +134,16 @@ class Summary:
             "range_median_pct": self.range_median,
             "range_p95_pct": self.range_p95,
             "flips": self.flips,
+            "flagged": self.flagged,
+            "flips_unflagged": self.flips_unflagged,
             "pnp_agreement_max_deg": self.agreement_max,
             **self.extra,
         }
+
+
+def _flagged(match: Match) -> bool:
+    pose = None if match.detection is None else match.detection.pose
+    return pose is not None and pose.ambiguous
 
 
 def _stat(values: list[float], q: float) -> float:
@@ -163,6 +173,8 @@ def summarize(
         range_median=_stat(ranges, 50),
         range_p95=_stat(ranges, 95),
         flips=sum(m.flipped for m in found),
+        flagged=sum(_flagged(m) for m in found),
+        flips_unflagged=sum(m.flipped and not _flagged(m) for m in found),
         agreement_max=max(agreement) if agreement else float("nan"),
     )
 

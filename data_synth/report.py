@@ -150,7 +150,7 @@ def format_report(report: EvalReport) -> str:
     header = (
         f"{'backend':9s} {'group':16s} {'tags':>5s} {'recall':>7s} {'FP':>3s} "
         f"{'corner med/p95 px':>18s} {'rot med/p95 deg':>16s} {'range med/p95 %':>16s} "
-        f"{'flips':>5s} {'agree deg':>9s}"
+        f"{'flips':>5s} {'flagged':>7s} {'unflagged flips':>15s} {'agree deg':>9s}"
     )
     lines = [f"posekit eval: {report.folder}", header, "-" * len(header)]
     for backend, data in report.backends.items():
@@ -165,7 +165,8 @@ def format_report(report: EvalReport) -> str:
                 f"{s['corner_median_px']:8.4f}/{s['corner_p95_px']:<9.4f} "
                 f"{s['rotation_median_deg']:7.4f}/{s['rotation_p95_deg']:<8.4f} "
                 f"{s['range_median_pct']:7.4f}/{s['range_p95_pct']:<8.4f} "
-                f"{s['flips']:5d} {s['pnp_agreement_max_deg']:9.1e}"
+                f"{s['flips']:5d} {s.get('flagged', 0):7d} {s.get('flips_unflagged', 0):15d} "
+                f"{s['pnp_agreement_max_deg']:9.1e}"
             )
         lines.append(f"{backend:9s} images/s: {data['overall']['images_per_second']:.1f}")
     return "\n".join(lines)

@@ -15,7 +15,7 @@ from posekit.errors import (
 )
 from posekit.families import FAMILIES, Family, get_family
 from posekit.layout import Body, Layout, LayoutTag
-from posekit.locate import CameraLocation, body_orientation, locate_camera
+from posekit.locate import CameraLocation, body_orientation, locate_camera, resolve_with_layout
 from posekit.orientation import Orientation, angle_between, mixed_product
 from posekit.pose import PoseSolution, TagPose, estimate_pose
 from posekit.transform import Transform
@@ -49,4 +49,5 @@ __all__ = [
     "get_family",
     "locate_camera",
     "mixed_product",
+    "resolve_with_layout",
 ]

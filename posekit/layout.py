@@ -225,9 +225,13 @@ class Layout:
         for marker, points in zip(markers, board.getObjPoints(), strict=True):
             # OpenCV's corners as it draws the marker, turned to the family's upright order.
             c = np.roll(np.asarray(points, dtype=np.float64).reshape(4, 3), -fam.opencv_turns, 0)
+            # OpenCV keeps board points in float32: their sides are square to about 1e-6 only,
+            # so the frame is made exactly orthonormal (x along the top side, z its normal).
             x, y = c[1] - c[0], c[0] - c[3]
-            side = float(np.linalg.norm(x))  # OpenCV keeps board points in float32
-            R = np.column_stack([x / side, y / side, np.cross(x, y) / side**2])
+            x = x / np.linalg.norm(x)
+            z = np.cross(x, y)
+            z /= np.linalg.norm(z)
+            R = np.column_stack([x, np.cross(z, x), z])
             key = (fam.name, int(marker))
             tags[key] = LayoutTag(fam.name, int(marker), marker_length, Transform(R, c.mean(0)))
         return cls(tags, source)

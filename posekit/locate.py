@@ -10,7 +10,7 @@ the corners' covariance from their edge fits.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -21,7 +21,7 @@ from posekit.camera import Camera
 from posekit.detection import Detection
 from posekit.errors import InvalidInputError
 from posekit.layout import Body, Layout, TagKey
-from posekit.orientation import Orientation
+from posekit.orientation import Orientation, angle_between
 from posekit.pose import (
     TagPose,
     corner_covariance_ideal,
@@ -32,10 +32,13 @@ from posekit.pose import (
 from posekit.transform import Transform
 from posekit.validation import FloatArray
 
-__all__ = ["CameraLocation", "body_orientation", "locate_camera"]
+__all__ = ["CameraLocation", "body_orientation", "locate_camera", "resolve_with_layout"]
 
 #: A tag agrees with a pose when its corners reproject within this RMS (pixels).
 INLIER_RMS_PX = 2.0
+#: A tag's solution is consistent with the solved camera when its rotation is within this
+#: angle (degrees) of the one the layout predicts (:func:`resolve_with_layout`).
+LAYOUT_AGREEMENT_DEG = 10.0
 #: After the joint refinement, a tag must also lie within this many times the median tag
 #: residual, or within REFINED_FLOOR_PX (pixels), whichever is larger.
 REFINED_FACTOR = 6.0
@@ -260,6 +263,62 @@ def _covariance(
 
 #: How closely a declared body shape holds the fitted tag positions (metres).
 SHAPE_SIGMA_M = 1e-4
+
+
+def resolve_with_layout(
+    detections: Sequence[Detection], location: CameraLocation, layout: Layout
+) -> tuple[list[Detection], CameraLocation]:
+    """Each layout tag's pose chosen by the solved camera: of its two solutions, the one whose
+    rotation is nearer the rotation the layout predicts (``world2cam * tag2world``).
+
+    A single tag's corners often cannot tell its two solutions apart (``TagPose.ambiguous``);
+    the camera solved from all the layout's tags can. A tag whose nearer solution is still
+    more than ``LAYOUT_AGREEMENT_DEG`` from the prediction is not consistent with the camera:
+    its pose is left as the corners chose it and it is listed in ``dropped``.
+
+    Parameters
+    ----------
+    detections : sequence of Detection
+        The image's detections, as given to :func:`locate_camera`.
+    location : CameraLocation
+        What :func:`locate_camera` solved from them.
+    layout : Layout
+
+    Returns
+    -------
+    list of Detection
+        In the same order: layout tags with a pose get ``resolved_by="layout"`` (and the
+        alternative as ``tag2cam`` where it is the nearer); the others unchanged.
+    CameraLocation
+        ``location``, with the inconsistent tags moved from ``used`` to ``dropped``.
+    """
+    out: list[Detection] = []
+    inconsistent: list[TagKey] = []
+    for det in detections:
+        key = (det.family, det.id)
+        pose = det.pose
+        if pose is None or key not in layout or key in location.dropped:
+            out.append(det)
+            continue
+        predicted = (location.world2cam * layout[key].tag2world).R
+        chosen = float(np.degrees(angle_between(pose.tag2cam.R, predicted)))
+        other = (
+            float(np.degrees(angle_between(pose.alternative.tag2cam.R, predicted)))
+            if pose.alternative is not None
+            else np.inf
+        )
+        if min(chosen, other) > LAYOUT_AGREEMENT_DEG:
+            inconsistent.append(key)
+            out.append(det)
+            continue
+        out.append(det.with_pose(pose.choose(other < chosen, "layout")))
+    if inconsistent:
+        location = replace(
+            location,
+            used=tuple(k for k in location.used if k not in inconsistent),
+            dropped=location.dropped + tuple(dict.fromkeys(inconsistent)),
+        )
+    return out, location
 
 
 def body_orientation(

@@ -25,7 +25,12 @@ from posekit.families import Family
 from posekit.image import load_image
 from posekit.inputs import Unit
 from posekit.layout import Body, Layout
-from posekit.locate import CameraLocation, body_orientation, locate_camera
+from posekit.locate import (
+    CameraLocation,
+    body_orientation,
+    locate_camera,
+    resolve_with_layout,
+)
 from posekit.orientation import Orientation
 from posekit.records import body_record, camera_record, detection_record
 
@@ -133,8 +138,10 @@ class Pipeline:
         camera: Camera | None,
     ) -> UnitResult:
         """One image's records (and its annotated copy, when annotating)."""
-        records = tuple(detection_record(unit.source, unit.frame, d) for d in detections)
         located = self._locate(detections, camera)
+        if located is not None and self.layout is not None:
+            detections, located = resolve_with_layout(detections, located, self.layout)
+        records = tuple(detection_record(unit.source, unit.frame, d) for d in detections)
         if located is not None:
             records += (camera_record(unit.source, unit.frame, located),)
         records += tuple(

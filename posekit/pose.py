@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import cv2
@@ -24,10 +24,30 @@ from posekit.orientation import Orientation, angle_between
 from posekit.transform import Transform
 from posekit.validation import FloatArray, check_positive
 
-__all__ = ["PoseSolution", "TagPose", "estimate_pose", "pose_covariance", "tag_object_points"]
+__all__ = [
+    "PoseSolution",
+    "TagPose",
+    "estimate_pose",
+    "is_ambiguous",
+    "pose_covariance",
+    "tag_object_points",
+]
 
 #: A larger agreement between the a..h orientation and solvePnP's rotation is a bug.
 PNP_AGREEMENT_LIMIT_DEG = 1e-9
+#: The ambiguity rule (:func:`is_ambiguous`, docs/conventions.md "Ambiguous poses"): flagged
+#: when the other IPPE solution's error is within this ratio of the best's...
+AMBIGUITY_LIMIT = 0.2
+#: ... or explains the corners nearly as well given their noise: its excess chi-square over the
+#: chosen pose's (4 corners, 2 coordinates each, at the corners' own sigma) below this.
+CHI2_MARGIN = 25.0
+#: Levenberg-Marquardt from the worse IPPE solution that ends within this angle (degrees) of
+#: the chosen pose has slid into it; the alternative then stays IPPE's own solution.
+DISTINCT_DEG = 5.0
+#: Corner standard deviation assumed for corners without a covariance (pixels), at least.
+UNREFINED_CORNER_SIGMA_PX = 0.05
+#: The ways a written pose was chosen among the two (``TagPose.resolved_by``).
+RESOLVED_BY = ("single", "layout", "track")
 
 
 def tag_object_points(tag_size: float) -> FloatArray:
@@ -68,6 +88,16 @@ class TagPose:
         in the camera frame.
     pnp_agreement_deg : float
         Angle between ``orientation`` and ``tag2cam.R`` (chordal formula, exact to 1e-14 deg).
+    alternative : PoseSolution or None
+        The other IPPE solution, refined by Levenberg-Marquardt as long as it stays distinct
+        (more than ``DISTINCT_DEG`` from ``tag2cam``), else as IPPE gave it; None when IPPE
+        gave one solution.
+    ambiguous : bool
+        Whether the alternative explains the corners nearly as well (:func:`is_ambiguous`):
+        the rotation may be the flipped one.
+    resolved_by : {"single", "layout", "track"}
+        How ``tag2cam`` was chosen: the lower reprojection error of this tag alone, the
+        camera solved from a layout (:func:`posekit.resolve_with_layout`), or a track.
     """
 
     tag2cam: Transform
@@ -77,6 +107,9 @@ class TagPose:
     ambiguity: float
     orientation: Orientation
     pnp_agreement_deg: float
+    alternative: PoseSolution | None = None
+    ambiguous: bool = False
+    resolved_by: str = "single"
 
     @cached_property
     def cam2tag(self) -> Transform:
@@ -109,7 +142,44 @@ class TagPose:
 
     @property
     def abdfgh(self) -> FloatArray:
+        """The tag's a, b, d, f, g, h in the camera frame (``orientation.abdfgh``)."""
         return self.orientation.abdfgh
+
+    def choose(self, alternative: bool, resolved_by: str) -> TagPose:
+        """This pose with the choice between the two solutions made by other evidence.
+
+        Parameters
+        ----------
+        alternative : bool
+            Take the alternative as ``tag2cam`` (the current one becomes the alternative).
+        resolved_by : {"single", "layout", "track"}
+
+        Returns
+        -------
+        TagPose
+            With ``orientation``, ``reprojection_error`` and ``pnp_agreement_deg`` of the
+            chosen solution; ``ambiguous`` and ``ambiguity`` as the corners alone give them.
+        """
+        if resolved_by not in RESOLVED_BY:
+            raise InvalidInputError(
+                f"Expected resolved_by in {', '.join(RESOLVED_BY)}, got {resolved_by!r}."
+            )
+        if not alternative:
+            return replace(self, resolved_by=resolved_by)
+        if self.alternative is None:
+            raise InvalidInputError(
+                "Expected a pose with an alternative solution, got one without."
+            )
+        orientation, agreement = _orientation_of(self.alternative.tag2cam, self.tag_size)
+        return replace(
+            self,
+            tag2cam=self.alternative.tag2cam,
+            reprojection_error=self.alternative.reprojection_error,
+            orientation=orientation,
+            pnp_agreement_deg=agreement,
+            alternative=PoseSolution(self.tag2cam, self.reprojection_error),
+            resolved_by=resolved_by,
+        )
 
     def __repr__(self) -> str:
         theta, phi, psi = self.orientation.as_angles(degrees=True)
@@ -158,6 +228,54 @@ def refine_lm(
     against undistorted pixels ``ideal`` (N, 2), from ``start`` (source to camera)."""
     rvec, tvec = _refine_lm_rvec(points, ideal, camera.K, start.rvec, start.t, iterations)
     return Transform.from_rvec_tvec(rvec, tvec)
+
+
+def is_ambiguous(
+    ambiguity: float, error_px: float, other_error_px: float, corner_sigma_px: float
+) -> bool:
+    """The one rule for flagging a pose whose rotation may be the flipped one.
+
+    Ambiguous when the other IPPE solution's error is within ``AMBIGUITY_LIMIT`` (0.2) of the
+    best's (``ambiguity`` above it: PhotonVision's rule for discarding a sighting), or when the
+    other solution's excess chi-square ``4 (e_other^2 - e^2) / sigma^2`` (4 corners, RMS errors
+    in pixels, ``sigma`` the corners' standard deviation) is below ``CHI2_MARGIN`` (25): the
+    corners cannot tell the two apart at 5 sigma. Measured on 60 scenes of each of 13 presets
+    (docs/conventions.md): every flipped pose flagged, 3 % of the standard preset's.
+
+    Parameters
+    ----------
+    ambiguity : float
+        The best IPPE error over the other's.
+    error_px, other_error_px : float
+        RMS reprojection errors of the chosen pose and of the other IPPE solution, pixels.
+    corner_sigma_px : float
+        Standard deviation of one corner coordinate, pixels.
+
+    Returns
+    -------
+    bool
+    """
+    if not math.isfinite(other_error_px):
+        return False
+    excess = 4.0 * (other_error_px**2 - error_px**2) / max(corner_sigma_px, 1e-6) ** 2
+    return bool(ambiguity > AMBIGUITY_LIMIT or excess < CHI2_MARGIN)
+
+
+def _orientation_of(tag2cam: Transform, size: float) -> tuple[Orientation, float]:
+    """The a..h orientation of a tag2cam (nose and side of the tag) and its angle to R."""
+    orientation = Orientation.from_points(
+        tag2cam.R[:, 0] * (size / 2.0), tag2cam.R[:, 1] * (size / 2.0)
+    )
+    agreement = float(np.rad2deg(angle_between(orientation.as_matrix(), tag2cam.R)))
+    return orientation, agreement
+
+
+def _corner_sigma(detection: Detection) -> float:
+    """One corner coordinate's standard deviation: from the edge fit's covariance, else
+    ``UNREFINED_CORNER_SIGMA_PX``."""
+    if detection.corner_covariance is None:
+        return UNREFINED_CORNER_SIGMA_PX
+    return math.sqrt(max(float(np.trace(detection.corner_covariance)) / 8.0, 0.0))
 
 
 def estimate_pose(detection: Detection, camera: Camera, tag_size: float) -> TagPose:
@@ -209,10 +327,21 @@ def estimate_pose(detection: Detection, camera: Camera, tag_size: float) -> TagP
         ambiguity = solutions[0].reprojection_error / solutions[1].reprojection_error
     else:
         ambiguity = 0.0 if len(solutions) == 1 else 1.0
-    nose = refined.R[:, 0] * (size / 2.0)
-    side = refined.R[:, 1] * (size / 2.0)
-    orientation = Orientation.from_points(nose, side)
-    agreement = float(np.rad2deg(angle_between(orientation.as_matrix(), refined.R)))
+    alternative = None
+    if len(solutions) > 1:
+        other = ranked[1][1]
+        rvec2, tvec2 = _refine_lm_rvec(obj, ideal, camera.K, rvecs[other], tvecs[other])
+        other_refined = Transform.from_rvec_tvec(rvec2, tvec2)
+        other_error = _rms_error(camera, rvec2, tvec2, obj, pixels)
+        slid = np.degrees(angle_between(other_refined.R, refined.R)) < DISTINCT_DEG
+        if slid or not other_error <= ranked[1][0]:
+            alternative = solutions[1]
+        else:
+            alternative = PoseSolution(other_refined, other_error)
+    ambiguous = len(solutions) > 1 and is_ambiguous(
+        ambiguity, error, solutions[1].reprojection_error, _corner_sigma(detection)
+    )
+    orientation, agreement = _orientation_of(refined, size)
     if not agreement <= PNP_AGREEMENT_LIMIT_DEG:
         warnings.warn(
             f"a,b,d,f,g,h orientation of {detection.family} id {detection.id} disagrees with "
@@ -229,11 +358,9 @@ def estimate_pose(detection: Detection, camera: Camera, tag_size: float) -> TagP
         ambiguity=float(ambiguity),
         orientation=orientation,
         pnp_agreement_deg=agreement,
+        alternative=alternative,
+        ambiguous=bool(ambiguous),
     )
-
-
-#: Corner standard deviation assumed for corners without a covariance (pixels), at least.
-UNREFINED_CORNER_SIGMA_PX = 0.05
 
 
 def _isotropic_corner_covariance(reprojection_error: float) -> FloatArray:

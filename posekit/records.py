@@ -76,6 +76,16 @@ def detection_record(image: str, frame: int | None, det: Detection) -> dict[str,
             "distance": pose.distance,
             "reprojection_error_px": pose.reprojection_error,
             "ambiguity": pose.ambiguity,
+            "ambiguous": pose.ambiguous,
+            "resolved_by": pose.resolved_by,
+            "alternative": None
+            if pose.alternative is None
+            else {
+                "R": _round(pose.alternative.tag2cam.R, 12),
+                "t": _round(pose.alternative.tag2cam.t, 9),
+                "rvec": _round(pose.alternative.tag2cam.rvec, 12),
+                "reprojection_error_px": pose.alternative.reprojection_error,
+            },
             "pnp_agreement_deg": pose.pnp_agreement_deg,
             "camera_in_tag": {
                 "position": _round(pose.cam2tag.t, 9),
@@ -143,6 +153,10 @@ CSV_COLUMNS = (
     + ["a", "b", "d", "f", "g", "h", "theta_deg", "phi_deg", "psi_deg"]
     + ["distance", "reprojection_error_px", "ambiguity", "pnp_agreement_deg"]
     + ["cam_x", "cam_y", "cam_z", "cam_theta_deg", "cam_phi_deg", "cam_psi_deg"]
+    + ["ambiguous", "resolved_by"]
+    + [f"alt_R{i}{j}" for i in range(3) for j in range(3)]
+    + ["alt_tx", "alt_ty", "alt_tz", "alt_rvec_x", "alt_rvec_y", "alt_rvec_z"]
+    + ["alt_reprojection_error_px"]
 )
 
 
@@ -179,6 +193,15 @@ def flatten_record(record: dict[str, Any]) -> dict[str, Any]:
         row["cam_x"], row["cam_y"], row["cam_z"] = cam["position"]
         for key in ("theta_deg", "phi_deg", "psi_deg"):
             row[f"cam_{key}"] = cam[key]
+        row["ambiguous"], row["resolved_by"] = pose["ambiguous"], pose["resolved_by"]
+        alt = pose["alternative"]
+        if alt:
+            for i in range(3):
+                for j in range(3):
+                    row[f"alt_R{i}{j}"] = alt["R"][i][j]
+            row["alt_tx"], row["alt_ty"], row["alt_tz"] = alt["t"]
+            row["alt_rvec_x"], row["alt_rvec_y"], row["alt_rvec_z"] = alt["rvec"]
+            row["alt_reprojection_error_px"] = alt["reprojection_error_px"]
     return {c: ("" if row.get(c) is None else row[c]) for c in CSV_COLUMNS}
 
 

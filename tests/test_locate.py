@@ -192,6 +192,29 @@ def test_grid_board_layout_matches_opencvs_board(dictionary: str, turns: int) ->
         assert tag.size == 0.1
 
 
+@pytest.mark.parametrize(
+    ("size", "square", "marker"),
+    [((5, 7), 0.04, 0.02), ((4, 6), 0.035, 0.0261), ((8, 5), 0.03, 0.022)],
+)
+def test_charuco_board_layout_matches_opencvs_board(
+    size: tuple[int, int], square: float, marker: float
+) -> None:
+    """OpenCV keeps board points in float32; the tags' frames must still be rotations (the
+    tutorials' 5x7 board of 0.04 m squares was refused once Transform checked its R)."""
+    import cv2
+
+    layout = Layout.from_board(
+        kind="charuco", family="DICT_6X6_250", size=size, marker_length=marker, spacing=square
+    )
+    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_6X6_250)
+    board = cv2.aruco.CharucoBoard(size, square, marker, d)
+    ids = np.asarray(board.getIds()).ravel()
+    assert len(layout) == len(ids) > 0
+    for marker_id, points in zip(ids, board.getObjPoints(), strict=True):
+        tag = layout[("DICT_6X6_250", int(marker_id))]
+        np.testing.assert_allclose(tag.corners_world(), np.asarray(points), atol=2e-7)
+
+
 def test_located_board_pose_agrees_with_opencvs_own_board_solve() -> None:
     import cv2
 

@@ -33,6 +33,7 @@ CHECKS = {
     "range_median_pct_max": ("range_median", "max"),
     "range_p95_pct_max": ("range_p95", "max"),
     "flips_max": ("flips", "max"),
+    "flips_unflagged_max": ("flips_unflagged", "max"),
 }
 
 
