@@ -79,6 +79,9 @@ class Layout:
     tags: Mapping[TagKey, LayoutTag]
     source: str = "<layout>"
     bodies: Mapping[str, Body] = field(default_factory=dict)
+    #: The world frame: ``"layout"`` (the file's), ``"board"`` (an OpenCV board's) or
+    #: ``"wpilib"`` (the FRC field, NWU): camera records then also carry WPILib's camera axes.
+    world: str = "layout"
 
     def __len__(self) -> int:
         return len(self.tags)
@@ -234,7 +237,7 @@ class Layout:
             R = np.column_stack([x, np.cross(z, x), z])
             key = (fam.name, int(marker))
             tags[key] = LayoutTag(fam.name, int(marker), marker_length, Transform(R, c.mean(0)))
-        return cls(tags, source)
+        return cls(tags, source, world="board")
 
     @classmethod
     def from_wpilib(
@@ -291,7 +294,7 @@ class Layout:
             )
         if not tags:
             raise LayoutError(f"{source}: expected at least one tag, got none.")
-        return cls(tags, source)
+        return cls(tags, source, world="wpilib")
 
     def as_dict(self) -> dict[str, Any]:
         """The layout as a mapping that :meth:`from_dict` reads back (centre, nose, side).

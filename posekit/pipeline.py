@@ -143,7 +143,8 @@ class Pipeline:
             detections, located = resolve_with_layout(detections, located, self.layout)
         records = tuple(detection_record(unit.source, unit.frame, d) for d in detections)
         if located is not None:
-            records += (camera_record(unit.source, unit.frame, located),)
+            wpilib = self.layout is not None and self.layout.world == "wpilib"
+            records += (camera_record(unit.source, unit.frame, located, wpilib=wpilib),)
         records += tuple(
             body_record(unit.source, unit.frame, body, orientation)
             for body, orientation in self._bodies(detections, camera)

@@ -9,12 +9,14 @@ from collections.abc import Iterable, Iterator
 from typing import Any, TextIO
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from posekit.detection import Detection
 from posekit.errors import InvalidInputError
 from posekit.layout import Body
 from posekit.locate import CameraLocation
 from posekit.orientation import Orientation
+from posekit.transform import Transform
 
 __all__ = [
     "BODY_SCHEMA",
@@ -26,6 +28,7 @@ __all__ = [
     "camera_record",
     "detection_record",
     "flatten_record",
+    "wpilib_camera_pose",
 ]
 
 #: Name and version of the record schema; bumped on any incompatible change.
@@ -98,11 +101,59 @@ def detection_record(image: str, frame: int | None, det: Detection) -> dict[str,
     return record
 
 
-def camera_record(image: str, frame: int | None, located: CameraLocation) -> dict[str, Any]:
-    """One JSON-ready record of the camera's pose in a layout's world frame."""
+#: WPILib's camera axes (x forward, y left, z up) in OpenCV's (x right, y down, z forward):
+#: columns are the WPILib axes; ``R_wpilib = R_opencv @ _WPILIB_CAMERA``.
+_WPILIB_CAMERA = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+
+
+def wpilib_camera_pose(cam2world: Transform) -> dict[str, Any]:
+    """The camera's pose in WPILib's convention (a ``Pose3d`` as PhotonVision reports it):
+    the camera frame's x forward, y left, z up, in the field frame.
+
+    Parameters
+    ----------
+    cam2world : Transform
+        OpenCV camera axes (x right, y down, z forward) to the field frame.
+
+    Returns
+    -------
+    dict
+        ``R``, ``t`` (the camera centre, m), ``quat_wxyz`` (WPILib's order) and ``roll_deg``,
+        ``pitch_deg``, ``yaw_deg`` (WPILib's ``Rotation3d``: ``R = Rz(yaw) Ry(pitch) Rx(roll)``).
+    """
+    R = cam2world.R @ _WPILIB_CAMERA
+    x, y, z, w = Transform(R, cam2world.t).quat
+    yaw, pitch, roll = Rotation.from_matrix(R).as_euler("ZYX", degrees=True)
+    return {
+        "R": _round(R, 12),
+        "t": _round(cam2world.t, 9),
+        "quat_wxyz": _round([w, x, y, z], 12),
+        "roll_deg": float(roll),
+        "pitch_deg": float(pitch),
+        "yaw_deg": float(yaw),
+    }
+
+
+def camera_record(
+    image: str, frame: int | None, located: CameraLocation, *, wpilib: bool = False
+) -> dict[str, Any]:
+    """One JSON-ready record of the camera's pose in a layout's world frame.
+
+    Parameters
+    ----------
+    image : str
+    frame : int or None
+    located : CameraLocation
+    wpilib : bool
+        The world is a WPILib field: add ``cam2field_wpilib`` (:func:`wpilib_camera_pose`).
+
+    Returns
+    -------
+    dict
+    """
     c2w = located.cam2world
     theta, phi, psi = located.orientation.as_angles(degrees=True)
-    return {
+    record = {
         "schema": CAMERA_SCHEMA,
         "image": image,
         "frame": frame,
@@ -122,6 +173,9 @@ def camera_record(image: str, frame: int | None, located: CameraLocation) -> dic
         "tags_dropped": [f"{f}:{i}" for f, i in located.dropped],
         "residuals_px": {f"{f}:{i}": round(v, 6) for (f, i), v in located.residuals_px.items()},
     }
+    if wpilib:
+        record["cam2field_wpilib"] = wpilib_camera_pose(c2w)
+    return record
 
 
 def body_record(

@@ -430,3 +430,39 @@ def test_corner_covariance_matches_the_spread_of_refits() -> None:
         predicted.append(np.sqrt(np.diag(det.corner_covariance)))
     ratio = np.std(corners, axis=0) / np.mean(predicted, axis=0)
     assert ((ratio > 0.75) & (ratio < 1.25)).all(), ratio
+
+
+def test_camera_records_on_a_wpilib_field_carry_wpilibs_camera_axes() -> None:
+    """A camera 3 m in front of the blue wall's tag 7, turned back towards it (yaw 170 deg,
+    pitched 5 deg down): the record's WPILib pose is that Pose3d (x forward, y left, z up)."""
+    from posekit.records import camera_record
+
+    wall = {
+        "tags": [
+            {
+                "ID": 7,
+                "pose": {
+                    "translation": {"x": 0.0, "y": 4.0, "z": 1.45},
+                    "rotation": {"quaternion": {"W": 1.0, "X": 0.0, "Y": 0.0, "Z": 0.0}},
+                },
+            }
+        ],
+        "field": {"length": 16.54, "width": 8.21},
+    }
+    layout = Layout.from_dict(wall, source="field.json")
+    assert layout.world == "wpilib"
+    wpilib = Rotation.from_euler("ZYX", [170.0, 5.0, 0.0], degrees=True).as_matrix()
+    to_opencv = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])  # columns
+    cam2field = Transform(wpilib @ to_opencv.T, [3.0, 4.2, 1.2])
+    image, camera = render_layout(layout, cam2field)
+    detections = posekit.detect(image, camera=camera, tag_size=0.1651)
+    location = locate_camera(detections, camera, layout)
+    record = camera_record("x.png", None, location, wpilib=True)["cam2field_wpilib"]
+    np.testing.assert_allclose(record["t"], [3.0, 4.2, 1.2], atol=0.01)
+    assert record["yaw_deg"] == pytest.approx(170.0, abs=0.5)
+    assert record["pitch_deg"] == pytest.approx(5.0, abs=0.5)
+    assert record["roll_deg"] == pytest.approx(0.0, abs=0.5)
+    np.testing.assert_allclose(record["R"], wpilib, atol=0.01)
+    w, x, y, z = record["quat_wxyz"]
+    np.testing.assert_allclose(Rotation.from_quat([x, y, z, w]).as_matrix(), wpilib, atol=0.01)
+    assert "cam2field_wpilib" not in camera_record("x.png", None, location)
