@@ -41,8 +41,8 @@ import posekit
 from data_synth.dataset import dataset_specs
 from data_synth.evaluate import Match, detector_for, match_detections
 from data_synth.render import TagTruth, render_scene
-from posekit.backends.apriltag import APRILTAG_PIXEL_OFFSET
-from posekit.detection import Detection, quad_center
+from posekit.backends.apriltag import APRILTAG_PIXEL_OFFSET, from_library
+from posekit.detection import Detection
 from posekit.image import GrayImage, load_image, to_gray
 
 REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
@@ -60,25 +60,11 @@ def library(families: Sequence[str], decimate: float) -> Run:
     detectors = [(f, apriltag.apriltag(f, decimate=decimate)) for f in families]
 
     def run(gray: GrayImage) -> list[Detection]:
-        out = []
-        for family, detector in detectors:
-            for det in detector.detect(gray):
-                corners = (
-                    np.asarray(det["lb-rb-rt-lt"], dtype=np.float64)[[3, 2, 1, 0]]
-                    - APRILTAG_PIXEL_OFFSET
-                )
-                out.append(
-                    Detection(
-                        family=family,
-                        id=int(det["id"]),
-                        corners=corners,
-                        center=quad_center(corners),
-                        hamming=int(det["hamming"]),
-                        decision_margin=float(det["margin"]),
-                        backend="apriltag",
-                    )
-                )
-        return out
+        return [
+            from_library(det, family)
+            for family, detector in detectors
+            for det in detector.detect(gray)
+        ]
 
     return run
 

@@ -276,29 +276,26 @@ def test_malformed_board_is_refused() -> None:
         )
 
 
+def wpilib_field(*tags: tuple[int, tuple[float, float, float], float]) -> dict:
+    """A WPILib AprilTagFieldLayout JSON tree: (ID, translation, yaw in degrees) per tag."""
+    entries = []
+    for marker, (x, y, z), yaw_deg in tags:
+        qx, qy, qz, qw = Rotation.from_euler("z", yaw_deg, degrees=True).as_quat()
+        quaternion = {"W": qw, "X": qx, "Y": qy, "Z": qz}
+        entries.append(
+            {
+                "ID": marker,
+                "pose": {
+                    "translation": {"x": x, "y": y, "z": z},
+                    "rotation": {"quaternion": quaternion},
+                },
+            }
+        )
+    return {"tags": entries, "field": {"length": 16.54, "width": 8.21}}
+
+
 def test_wpilib_field_layout_tags_face_where_wpilib_says() -> None:
-    yaw = Rotation.from_euler("z", 180, degrees=True).as_quat()  # x, y, z, w
-    field = {
-        "tags": [
-            {
-                "ID": 4,
-                "pose": {
-                    "translation": {"x": 16.5, "y": 5.5, "z": 1.45},
-                    "rotation": {
-                        "quaternion": {"W": yaw[3], "X": yaw[0], "Y": yaw[1], "Z": yaw[2]}
-                    },
-                },
-            },
-            {
-                "ID": 7,
-                "pose": {
-                    "translation": {"x": 0.0, "y": 4.0, "z": 1.45},
-                    "rotation": {"quaternion": {"W": 1.0, "X": 0.0, "Y": 0.0, "Z": 0.0}},
-                },
-            },
-        ],
-        "field": {"length": 16.54, "width": 8.21},
-    }
+    field = wpilib_field((4, (16.5, 5.5, 1.45), 180.0), (7, (0.0, 4.0, 1.45), 0.0))
     layout = Layout.from_dict(field, source="field.json")
     red = layout[("tag36h11", 4)]
     assert red.size == pytest.approx(0.1651)
@@ -437,18 +434,7 @@ def test_camera_records_on_a_wpilib_field_carry_wpilibs_camera_axes() -> None:
     pitched 5 deg down): the record's WPILib pose is that Pose3d (x forward, y left, z up)."""
     from posekit.records import camera_record
 
-    wall = {
-        "tags": [
-            {
-                "ID": 7,
-                "pose": {
-                    "translation": {"x": 0.0, "y": 4.0, "z": 1.45},
-                    "rotation": {"quaternion": {"W": 1.0, "X": 0.0, "Y": 0.0, "Z": 0.0}},
-                },
-            }
-        ],
-        "field": {"length": 16.54, "width": 8.21},
-    }
+    wall = wpilib_field((7, (0.0, 4.0, 1.45), 0.0))
     layout = Layout.from_dict(wall, source="field.json")
     assert layout.world == "wpilib"
     wpilib = Rotation.from_euler("ZYX", [170.0, 5.0, 0.0], degrees=True).as_matrix()

@@ -22,7 +22,7 @@ from posekit.families import Family, get_family
 from posekit.image import GrayImage
 from posekit.validation import check_int, check_number
 
-__all__ = ["APRILTAG_PIXEL_OFFSET", "AprilTagBackend"]
+__all__ = ["APRILTAG_PIXEL_OFFSET", "AprilTagBackend", "from_library"]
 
 #: The library's pixel convention minus OpenCV's, in x and in y.
 APRILTAG_PIXEL_OFFSET = 0.5
@@ -144,19 +144,34 @@ class AprilTagBackend:
             for det in detections:
                 if det["margin"] < floor:
                     continue  # a ghost: noise decodes with a small margin
-                corners = (
-                    np.asarray(det["lb-rb-rt-lt"], dtype=np.float64)[_TO_POSEKIT_ORDER]
-                    - APRILTAG_PIXEL_OFFSET
-                )
-                results.append(
-                    Detection(
-                        family=name,
-                        id=int(det["id"]),
-                        corners=corners,
-                        center=quad_center(corners),
-                        hamming=int(det["hamming"]),
-                        decision_margin=float(det["margin"]),
-                        backend=self.name,
-                    )
-                )
+                results.append(from_library(det, name))
         return results
+
+
+def from_library(det: dict[str, Any], family: str) -> Detection:
+    """One apriltag-python detection in posekit's conventions (corner order, pixel centres).
+
+    Parameters
+    ----------
+    det : dict
+        As ``apriltag.apriltag(...).detect`` gives it (``id``, ``hamming``, ``margin``,
+        ``lb-rb-rt-lt``).
+    family : str
+        posekit's name of its family.
+
+    Returns
+    -------
+    Detection
+    """
+    corners = (
+        np.asarray(det["lb-rb-rt-lt"], dtype=np.float64)[_TO_POSEKIT_ORDER] - APRILTAG_PIXEL_OFFSET
+    )
+    return Detection(
+        family=family,
+        id=int(det["id"]),
+        corners=corners,
+        center=quad_center(corners),
+        hamming=int(det["hamming"]),
+        decision_margin=float(det["margin"]),
+        backend=AprilTagBackend.name,
+    )
