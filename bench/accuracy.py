@@ -194,14 +194,14 @@ def bench_real(passes: int) -> None:
             else None
         )
         total = sum(map(len, reference))
-        bare = timed(runs["library d2"], images, passes)[1]
+        timings = {name: timed(run, images, passes) for name, run in runs.items()}
+        bare = timings["library d2"][1]
         print(f"\n{folder}: {len(images)} photos, {total} reference tags (library d1, hamming 0)")
         print(
             f"{'row':12s} {'recall':>7s} {'extra':>6s} {'to published':>12s} "
             f"{'ms':>6s} {'x d2':>5s}"
         )
-        for name, run in runs.items():
-            outputs, seconds = timed(run, images, passes)
+        for name, (outputs, seconds) in timings.items():
             hits = 0
             extra = 0
             distances: list[float] = []
