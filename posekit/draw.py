@@ -15,7 +15,11 @@ __all__ = ["AXIS_COLORS_BGR", "annotate", "axis_endpoints", "draw_axes"]
 #: x red, y green, z blue (OpenCV's drawFrameAxes colours), in BGR.
 AXIS_COLORS_BGR = ((0, 0, 255), (0, 255, 0), (255, 0, 0))
 _OUTLINE = (0, 255, 255)
+#: The outline of a tag whose pose is ambiguous and not resolved (orange): a person should doubt it.
+_OUTLINE_DOUBT = (0, 140, 255)
 _CORNER0 = (255, 0, 255)
+#: How strongly an ambiguous pose's alternative axes are drawn over the image.
+_ALTERNATIVE_WEIGHT = 0.4
 
 
 def _scale(image: npt.NDArray[np.uint8]) -> tuple[int, float]:
@@ -60,7 +64,26 @@ def annotate(
 
     Tag outlines, a dot on corner 0 (the printed top-left), the id, and where a pose is known
     the tag's axes (length tag size / 2) and a label with the distance and theta/phi/psi.
-    With ``world2cam`` (a layout's camera pose), the world frame's axes too, drawn thicker.
+    A pose that is ambiguous and was not resolved by other evidence (``TagPose.ambiguous``,
+    ``resolved_by == "single"``) is drawn in doubt: an orange outline, a ``?`` after its label
+    and its alternative's axes faint beside its own. With ``world2cam`` (a layout's camera
+    pose), the world frame's axes too, drawn thicker.
+
+    Parameters
+    ----------
+    image : ndarray
+        Gray, BGR or BGRA, uint8.
+    detections : list of Detection
+    camera : Camera, optional
+        Needed to draw axes.
+    world2cam : Transform, optional
+    world_axis_length : float
+        Length of the world axes, metres.
+
+    Returns
+    -------
+    ndarray
+        A BGR copy with the drawing.
     """
     if image.ndim == 2:
         canvas = np.asarray(cv2.cvtColor(image, cv2.COLOR_GRAY2BGR), dtype=np.uint8)
@@ -71,9 +94,13 @@ def annotate(
     thickness, font = _scale(canvas)
     if world2cam is not None and camera is not None and world_axis_length > 0:
         draw_axes(canvas, world2cam, camera, world_axis_length, 2 * thickness)
+    doubtful: list[Detection] = []
     for det in detections:
+        pose = det.pose
+        doubt = pose is not None and pose.ambiguous and pose.resolved_by == "single"
         quad = np.round(det.corners * 16).astype(np.int32).reshape(-1, 1, 2)
-        cv2.polylines(canvas, [quad], True, _OUTLINE, thickness, cv2.LINE_AA, shift=4)
+        outline = _OUTLINE_DOUBT if doubt else _OUTLINE
+        cv2.polylines(canvas, [quad], True, outline, thickness, cv2.LINE_AA, shift=4)
         c0 = tuple(round(v) for v in det.corners[0])
         cv2.circle(canvas, c0, 2 * thickness + 1, _CORNER0, -1, cv2.LINE_AA)
         label = f"{det.id}"
@@ -81,10 +108,23 @@ def annotate(
             draw_axes(canvas, det.pose.tag2cam, camera, det.pose.tag_size / 2.0, thickness)
             theta, phi, psi = det.pose.orientation.as_angles(degrees=True)
             label += f" {det.pose.distance:.2f}m th{theta:.0f} ph{phi:.0f} ps{psi:.0f}"
+            if doubt:
+                label += " ?"
+                doubtful.append(det)
         top = det.corners[:, 1].min()
         org = (int(det.corners[:, 0].min()), int(max(12 * font, top - 4 * thickness)))
         for color, width in (((0, 0, 0), thickness + 2), ((255, 255, 255), thickness)):
             cv2.putText(
                 canvas, label, org, cv2.FONT_HERSHEY_SIMPLEX, font, color, width, cv2.LINE_AA
             )  # a dark halo first, so the label reads on any background
+    if doubtful and camera is not None:
+        # Drawn on a copy and blended: only the alternative axes' pixels change.
+        faint = canvas.copy()
+        for det in doubtful:
+            assert det.pose is not None
+            if det.pose.alternative is not None:
+                length = det.pose.tag_size / 2.0
+                draw_axes(faint, det.pose.alternative.tag2cam, camera, length, thickness)
+        w = _ALTERNATIVE_WEIGHT
+        canvas = np.asarray(cv2.addWeighted(faint, w, canvas, 1.0 - w, 0.0), dtype=np.uint8)
     return canvas

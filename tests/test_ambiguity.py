@@ -164,3 +164,20 @@ def test_choriginal_markers_take_the_boards_solution(realdata: Path) -> None:
     before = {d.id: off(d) for d in detections}
     assert min(before[4], before[15], before[16]) > 25.0
     assert len(resolved) == 17 and max(off(d) for d in resolved) < 10.0
+
+
+def test_annotate_draws_an_unresolved_ambiguous_pose_in_doubt() -> None:
+    from posekit.draw import _OUTLINE_DOUBT, annotate
+
+    world2cam, detections, camera = far_board_view(1)
+    doubtful = [d for d in detections if pose_of(d).ambiguous]
+    assert doubtful
+    image, _ = render_layout(FAR_BOARD, world2cam.inv(), seed=1)
+    in_doubt = annotate(image, doubtful, camera)
+    resolved = [d.with_pose(pose_of(d).choose(False, "layout")) for d in doubtful]
+    settled = annotate(image, resolved, camera)
+    orange = np.all(in_doubt == _OUTLINE_DOUBT, axis=-1)
+    assert orange.sum() > 50 and not np.all(settled == _OUTLINE_DOUBT, axis=-1).any()
+    # Beyond the outline, the alternative's faint axes change pixels too.
+    changed = np.any(in_doubt != settled, axis=-1)
+    assert (changed & ~orange).sum() > 0.5 * orange.sum()
