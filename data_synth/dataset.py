@@ -12,10 +12,11 @@ import numpy as np
 
 from data_synth.presets import get_preset, make_scenes
 from data_synth.render import TagTruth, render_scene
+from data_synth.sequence import sequence_specs
 from data_synth.spec import SceneSpec
 from posekit.errors import OutputExistsError, PosekitError
 
-__all__ = ["TruthImage", "dataset_specs", "read_truth", "write_dataset"]
+__all__ = ["TruthImage", "dataset_specs", "read_truth", "write_dataset", "write_sequence"]
 
 
 @dataclass(frozen=True)
@@ -26,6 +27,8 @@ class TruthImage:
     preset: str
     tags: tuple[TagTruth, ...]
     camera: dict[str, Any]
+    #: The frame index in a sequence (``posekit synth --sequence``); None for scenes.
+    frame: int | None = None
 
 
 def dataset_specs(preset: str, scenes: int, seed: int = 0) -> list[SceneSpec]:
@@ -50,7 +53,24 @@ def write_dataset(
     The scenes are :func:`dataset_specs`'s. Deterministic: one seed gives byte-identical files.
     """
     specs = dataset_specs(preset, scenes, seed)
-    folder = Path(out)
+    return _write(Path(out), specs, preset, seed, force, frames=False)
+
+
+def write_sequence(
+    *, out: str | Path, kind: str, frames: int, seed: int = 0, force: bool = False
+) -> Path:
+    """Render the ``frames`` frames of a sequence (:mod:`data_synth.sequence`) into ``out``.
+
+    As :func:`write_dataset`, and each truth line carries its ``frame`` index; a frame where
+    the tag is out of view has an image and no tags. Returns the truth file's path.
+    """
+    specs = sequence_specs(kind, frames, seed)
+    return _write(Path(out), specs, kind, seed, force, frames=True)
+
+
+def _write(
+    folder: Path, specs: list[SceneSpec], label: str, seed: int, force: bool, *, frames: bool
+) -> Path:
     truth_path = folder / "truth.jsonl"
     if truth_path.exists() and not force:
         raise OutputExistsError(f"{truth_path}: already exists.")
@@ -59,20 +79,18 @@ def write_dataset(
     lines = []
     for i, spec in enumerate(specs):
         image, truths = render_scene(spec)
-        name = f"images/{preset}_{seed:04d}_{i:05d}.png"
+        name = f"images/{label}_{seed:04d}_{i:05d}.png"
         if not cv2.imwrite(str(folder / name), image, [cv2.IMWRITE_PNG_COMPRESSION, 6]):
             raise PosekitError(f"{folder / name}: could not write the image.")
-        lines.append(
-            json.dumps(
-                {
-                    "image": name,
-                    "preset": preset,
-                    "camera": _camera_dict(spec.camera),
-                    "tags": [t.as_dict() for t in truths],
-                },
-                sort_keys=True,
-            )
-        )
+        line: dict[str, Any] = {
+            "image": name,
+            "preset": label,
+            "camera": _camera_dict(spec.camera),
+            "tags": [t.as_dict() for t in truths],
+        }
+        if frames:
+            line["frame"] = i
+        lines.append(json.dumps(line, sort_keys=True))
     truth_path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return truth_path
 
@@ -135,6 +153,7 @@ def read_truth(folder: str | Path) -> list[TruthImage]:
                 preset=str(data.get("preset", "unknown")),
                 tags=tuple(_tag_from_dict(t, where) for t in data["tags"]),
                 camera=data.get("camera", {}),
+                frame=None if data.get("frame") is None else int(data["frame"]),
             )
         )
     return out

@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -222,3 +223,49 @@ def test_existing_dataset_is_not_overwritten_without_force(tmp_path: Path) -> No
         ).returncode
         == 0
     )
+
+
+def test_sequences_follow_their_trajectories() -> None:
+    from data_synth.sequence import sequence_specs
+
+    def truths(kind: str, frames: int = 40) -> list:
+        return [render_scene(spec)[1] for spec in sequence_specs(kind, frames, seed=2)]
+
+    def tilt(t: Any) -> float:
+        return float(np.degrees(np.arccos(t.R[:, 2] @ (-t.t / np.linalg.norm(t.t)))))
+
+    drift = [t for frame in truths("drift") for t in frame]
+    assert len(drift) == 40
+    assert all(4.0 <= np.linalg.norm(t.t) <= 5.6 and tilt(t) <= 10.0 for t in drift)
+    turn = [t for frame in truths("turn") for t in frame]
+    assert min(tilt(t) for t in turn) < 5.0 and max(tilt(t) for t in turn) > 30.0
+    static = [t for frame in truths("static", 5) for t in frame]
+    assert all(np.array_equal(t.corners, static[0].corners) for t in static)
+    reenter = [len(frame) for frame in truths("reenter")]
+    assert reenter[0] == reenter[-1] == 1 and 0 in reenter  # leaves the view, comes back
+
+
+def test_a_drifting_far_tag_flips_per_frame_and_every_flip_is_flagged() -> None:
+    """The case a tracker must fix: single frames pick the wrong solution often."""
+    from data_synth.sequence import sequence_specs
+
+    specs = sequence_specs("drift", 120, seed=1)
+    summary, _ = evaluate_scenes(specs)
+    assert summary.recall == 1.0
+    assert summary.flips >= 0.1 * summary.tags  # measured 15 % over 120 frames
+    assert summary.flips_unflagged == 0
+
+
+def test_synth_writes_a_sequence_with_frames(tmp_path: Path) -> None:
+    done = subprocess.run(
+        [sys.executable, "-m", "posekit_cli", "synth", "--out", str(tmp_path / "seq")]
+        + ["--sequence", "reenter", "--frames", "12"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stderr
+    truth = read_truth(tmp_path / "seq")
+    assert [t.frame for t in truth] == list(range(12))
+    assert len(list((tmp_path / "seq" / "images").iterdir())) == 12
+    assert any(not t.tags for t in truth) and truth[0].tags
