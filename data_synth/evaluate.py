@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from data_synth.render import TagTruth, render_scene
 from data_synth.spec import SceneSpec
@@ -15,6 +16,7 @@ from posekit.detect import Detector
 from posekit.detection import Detection
 from posekit.families import get_family
 from posekit.orientation import angle_between
+from posekit.validation import FloatArray
 
 __all__ = [
     "Match",
@@ -23,6 +25,7 @@ __all__ = [
     "detector_for",
     "evaluate_scenes",
     "match_detections",
+    "sequence_jitter",
     "summarize",
 ]
 
@@ -139,6 +142,45 @@ class Summary:
             "pnp_agreement_max_deg": self.agreement_max,
             **self.extra,
         }
+
+
+def sequence_jitter(matches: Sequence[Match]) -> dict[str, float]:
+    """How much each tag's pose error moves from frame to frame over a sequence.
+
+    Per tag seen in at least 3 frames: the standard deviation over frames of its position
+    error (``t - t_true``, RMS over the three axes) and of its rotation error (the rotation
+    vector of ``R_true^T R``, RMS over the axes); the median over tags. On a static tag it is
+    the jitter; a frame whose pose is the flipped one adds to it.
+
+    Parameters
+    ----------
+    matches : sequence of Match
+        The matches of every frame of one sequence.
+
+    Returns
+    -------
+    dict
+        ``jitter_position_mm`` and ``jitter_rotation_deg`` (NaN without 3 frames of a tag).
+    """
+    errors: dict[tuple[str, int], list[FloatArray]] = {}
+    for m in matches:
+        pose = None if m.detection is None else m.detection.pose
+        if pose is None:
+            continue
+        turn = Rotation.from_matrix(m.truth.R.T @ pose.tag2cam.R).as_rotvec()
+        errors.setdefault((m.truth.family, m.truth.id), []).append(
+            np.concatenate([pose.tag2cam.t - m.truth.t, turn])
+        )
+    position, rotation = [], []
+    for rows in errors.values():
+        if len(rows) >= 3:
+            spread = np.std(np.array(rows), axis=0)
+            position.append(1000.0 * float(np.sqrt(np.mean(spread[:3] ** 2))))
+            rotation.append(float(np.degrees(np.sqrt(np.mean(spread[3:] ** 2)))))
+    return {
+        "jitter_position_mm": float(np.median(position)) if position else float("nan"),
+        "jitter_rotation_deg": float(np.median(rotation)) if rotation else float("nan"),
+    }
 
 
 def _flagged(match: Match) -> bool:

@@ -19,6 +19,7 @@ from data_synth.evaluate import (
     default_backend,
     detector_for,
     match_detections,
+    sequence_jitter,
     summarize,
 )
 from posekit.camera import Camera
@@ -90,6 +91,8 @@ def evaluate_dataset(
             preset_fps[entry.preset] = preset_fps.get(entry.preset, 0) + len(fps)
         overall = summarize(matches, false_positives)
         overall.extra["images_per_second"] = len(images) / seconds if seconds > 0 else float("nan")
+        if any(entry.frame is not None for entry in truth):
+            overall.extra.update(sequence_jitter(matches))
         report.backends[backend] = {
             "overall": overall.as_dict(),
             "presets": {k: summarize(v, preset_fps[k]).as_dict() for k, v in per_preset.items()},
@@ -169,4 +172,11 @@ def format_report(report: EvalReport) -> str:
                 f"{s['pnp_agreement_max_deg']:9.1e}"
             )
         lines.append(f"{backend:9s} images/s: {data['overall']['images_per_second']:.1f}")
+        if "jitter_position_mm" in data["overall"]:
+            lines.append(
+                f"{backend:9s} sequence jitter: position "
+                f"{data['overall']['jitter_position_mm']:.3f} mm, rotation "
+                f"{data['overall']['jitter_rotation_deg']:.4f} deg (frame-to-frame spread of "
+                "the errors; flipped frames add to it)"
+            )
     return "\n".join(lines)

@@ -269,3 +269,20 @@ def test_synth_writes_a_sequence_with_frames(tmp_path: Path) -> None:
     assert [t.frame for t in truth] == list(range(12))
     assert len(list((tmp_path / "seq" / "images").iterdir())) == 12
     assert any(not t.tags for t in truth) and truth[0].tags
+
+
+def test_eval_reports_the_jitter_of_a_sequence(tmp_path: Path) -> None:
+    from data_synth.dataset import write_sequence
+    from data_synth.report import evaluate_dataset, format_report
+
+    write_sequence(out=tmp_path / "static", kind="static", frames=12, seed=1)
+    write_sequence(out=tmp_path / "drift", kind="drift", frames=12, seed=1)
+    static = evaluate_dataset(folder=tmp_path / "static").backends["apriltag"]["overall"]
+    drift = evaluate_dataset(folder=tmp_path / "drift").backends["apriltag"]["overall"]
+    # A static tag 2 m away at noise 3: a fraction of a millimetre, a few hundredths of a degree.
+    assert 0.0 < static["jitter_position_mm"] < 0.5 and 0.0 < static["jitter_rotation_deg"] < 0.1
+    assert drift["jitter_rotation_deg"] > 10 * static["jitter_rotation_deg"]
+    assert "sequence jitter" in format_report(evaluate_dataset(folder=tmp_path / "static"))
+    write_dataset(out=tmp_path / "scenes", preset="easy", scenes=2, seed=1)
+    scenes = evaluate_dataset(folder=tmp_path / "scenes").backends["apriltag"]["overall"]
+    assert "jitter_position_mm" not in scenes
