@@ -8,7 +8,7 @@ from typing import Any
 
 from posekit.batch import annotate_files
 
-from .common import add_detector_arguments, detector_config
+from .common import add_detector_arguments, detector_config, engine_options
 
 EXAMPLE = """example:
   posekit annotate photos/ --camera camera.yaml --tag-size 0.16 --out-dir annotated/"""
@@ -39,6 +39,7 @@ def run(args: argparse.Namespace) -> int:
         recursive=args.recursive,
         force=args.force,
         quiet=args.quiet,
+        **engine_options(args),
     )
     if not args.quiet:
         print(f"posekit annotate: {summary.line()}; written to {args.out_dir}", file=sys.stderr)

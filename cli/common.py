@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from posekit.batch import DetectorConfig, warn_stderr
+from posekit.batch import ENGINES, DetectorConfig, warn_stderr
 from posekit.camera import Camera
 from posekit.camera_files import load_tree
 from posekit.errors import InvalidInputError, UsageError
@@ -79,7 +79,31 @@ def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="keep the backend's corners (no sub-pixel edge fit)",
     )
-    parser.add_argument("--workers", type=int, metavar="N", help="parallel workers (default: CPUs)")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        metavar="N",
+        help="parallel worker processes (default: CPUs); with --engine dask and no --scheduler, "
+        "the LocalCluster's",
+    )
+    parser.add_argument(
+        "--engine",
+        choices=ENGINES,
+        help="where the work runs: local (this machine's processes; the default) or dask (a "
+        "Dask cluster, pip install 'posekit[dask]'; docs/scale.md)",
+    )
+    parser.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="with --engine dask (implied): join the running cluster of this scheduler "
+        "(tcp://HOST:8786) instead of starting a LocalCluster",
+    )
+    parser.add_argument(
+        "--ship-bytes",
+        action="store_true",
+        help="with --engine dask: send each image's bytes to the workers (for workers that do "
+        "not see the input files); annotated images come back the same way",
+    )
     parser.add_argument("--recursive", action="store_true", help="descend into subfolders")
     parser.add_argument(
         "--every", type=int, default=1, metavar="K", help="for videos, every K-th frame"
@@ -122,6 +146,16 @@ def _check_counts(args: argparse.Namespace) -> None:
         raise UsageError(f"--every: expected an integer >= 1, got {args.every}.")
     if args.workers is not None and args.workers < 1:
         raise UsageError(f"--workers: expected an integer >= 1, got {args.workers}.")
+
+
+def engine_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The batch call's engine arguments: ``--engine``, ``--scheduler``, ``--ship-bytes``."""
+    engine = args.engine or ("dask" if args.scheduler is not None else "local")
+    if engine != "dask":
+        for flag, value in (("--scheduler", args.scheduler), ("--ship-bytes", args.ship_bytes)):
+            if value:
+                raise UsageError(f"{flag} applies to --engine dask only.")
+    return {"engine": engine, "scheduler": args.scheduler, "ship_bytes": args.ship_bytes}
 
 
 def detector_config(args: argparse.Namespace) -> DetectorConfig:

@@ -1,27 +1,33 @@
 """The commands' library calls: inputs in, records (and annotated images) out.
 
 :func:`detect_files` and :func:`annotate_files` expand the inputs, check the configuration
-before any worker starts, open their output, and drive :func:`posekit.engines.run_batch`: a
-bad image becomes a failure in the summary and the batch goes on.
+before any worker starts, open their output, and drive :func:`posekit.engines.run_batch` (the
+local engine) or :func:`posekit.engines.cluster.run_on_dask` (the Dask engine): a bad image
+becomes a failure in the summary and the batch goes on.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any, Protocol
 
-from posekit.engines.local import run_batch
+from posekit.engines import dask_engine
+from posekit.engines.local import as_client, run_batch
 from posekit.errors import InvalidInputError, OutputError, OutputExistsError
 from posekit.inputs import expand_inputs
 from posekit.pipeline import DetectorConfig, UnitResult
-from posekit.records import DETECTION_SCHEMA, RecordWriter
+from posekit.records import DETECTION_SCHEMA, ParquetWriter, RecordWriter
 
 __all__ = [
+    "ENGINES",
+    "FORMATS",
     "BatchSummary",
     "DetectorConfig",
     "annotate_files",
@@ -30,8 +36,23 @@ __all__ = [
     "warn_stderr",
 ]
 
+#: Record formats: JSON Lines (every record), and CSV and Parquet (detections only).
+FORMATS = ("jsonl", "csv", "parquet")
 #: Output suffixes and the record format each one means.
-FORMAT_SUFFIXES = {".csv": "csv", ".jsonl": "jsonl", ".ndjson": "jsonl", ".json": "jsonl"}
+FORMAT_SUFFIXES = {
+    ".csv": "csv",
+    ".jsonl": "jsonl",
+    ".ndjson": "jsonl",
+    ".json": "jsonl",
+    ".parquet": "parquet",
+    ".pq": "parquet",
+}
+#: Where a batch runs: this machine's processes, or a Dask cluster.
+ENGINES = ("local", "dask")
+
+
+class _Writer(Protocol):
+    def write(self, records: Sequence[dict[str, Any]]) -> None: ...
 
 
 @dataclass
@@ -62,13 +83,13 @@ def warn_stderr(message: str) -> None:
 
 def format_for(out: str | Path, fmt: str | None) -> str:
     """The record format for an output: ``fmt`` if given, else by the file's suffix
-    (``.csv`` is CSV; anything else, and ``-``, JSON Lines). A suffix that says the other
-    format than ``fmt`` is refused rather than written in the wrong one."""
+    (``.csv`` is CSV, ``.parquet`` Parquet; anything else, and ``-``, JSON Lines). A suffix
+    that says another format than ``fmt`` is refused rather than written in the wrong one."""
     implied = FORMAT_SUFFIXES.get(Path(str(out)).suffix.lower()) if str(out) != "-" else None
     if fmt is None:
         return implied or "jsonl"
-    if fmt not in ("jsonl", "csv"):
-        raise InvalidInputError(f"Expected format 'jsonl' or 'csv', got {fmt!r}.")
+    if fmt not in FORMATS:
+        raise InvalidInputError(f"Expected format 'jsonl', 'csv' or 'parquet', got {fmt!r}.")
     if implied is not None and implied != fmt:
         raise InvalidInputError(
             f"Expected an output name that fits format {fmt!r}, got {str(out)!r} "
@@ -77,17 +98,37 @@ def format_for(out: str | Path, fmt: str | None) -> str:
     return fmt
 
 
-def _open_output(out: str | Path, force: bool) -> tuple[TextIO, bool]:
+@contextlib.contextmanager
+def _output(out: str | Path, fmt: str, force: bool) -> Iterator[_Writer]:
+    """The record writer of an output file (or ``-``, stdout), closed on exit."""
+    binary = fmt == "parquet"
     if str(out) == "-":
-        return sys.stdout, False
-    path = Path(out)
-    if path.exists() and not force:
-        raise OutputExistsError(f"{path}: already exists.")
+        stream: Any = sys.stdout.buffer if binary else sys.stdout
+        close = False
+    else:
+        path = Path(out)
+        if path.exists() and not force:
+            raise OutputExistsError(f"{path}: already exists.")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            stream = path.open("wb") if binary else path.open("w", encoding="utf-8", newline="")
+        except OSError as exc:
+            raise OutputError(f"{path}: cannot write the output: {exc.strerror or exc}.") from exc
+        close = True
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        return path.open("w", encoding="utf-8", newline=""), True
-    except OSError as exc:
-        raise OutputError(f"{path}: cannot write the output: {exc.strerror or exc}.") from exc
+        if binary:
+            parquet = ParquetWriter(stream)
+            try:
+                yield parquet
+            finally:
+                parquet.close()
+        else:
+            yield RecordWriter(stream, fmt)
+    finally:
+        if close:
+            stream.close()
+        else:
+            stream.flush()
 
 
 def _progress(total: int | None, quiet: bool) -> Any:
@@ -101,7 +142,7 @@ def _progress(total: int | None, quiet: bool) -> Any:
 def _drive(
     results: Iterator[UnitResult],
     total: int,
-    writer: RecordWriter,
+    writer: _Writer,
     *,
     quiet: bool,
     warn: Callable[[str], None],
@@ -127,22 +168,66 @@ def _drive(
     return summary
 
 
-def _prepare(
+@contextlib.contextmanager
+def _batch(
     inputs: Sequence[str | Path],
     config: DetectorConfig,
-    workers: int | None,
+    options: _Engine,
     every: int,
     recursive: bool,
     annotate_dir: Path | None = None,
-) -> tuple[Iterator[UnitResult], int]:
+) -> Iterator[tuple[Iterator[UnitResult], int]]:
     """The batch's results (not started) and the input count, once everything but the output
-    is checked (``run_batch`` checks the configuration when called)."""
+    is checked; the engine (a Dask client it started) is shut down on exit."""
     items = expand_inputs(inputs, recursive=recursive)
     if not items:
         raise InvalidInputError(f"No input images found in {', '.join(map(str, inputs))}.")
-    count = workers if workers is not None else os.cpu_count() or 1
-    results = run_batch(items, config, workers=count, every=every, annotate_dir=annotate_dir)
-    return results, len(items)
+    workers = options.workers if options.workers is not None else os.cpu_count() or 1
+    client = as_client(options.executor) if options.executor is not None else None
+    if options.engine == "local" and client is None:
+        if options.ship_bytes:
+            raise InvalidInputError("Expected ship_bytes only with the Dask engine.")
+        if options.scheduler is not None:
+            raise InvalidInputError("Expected a scheduler address only with the Dask engine.")
+        yield (
+            run_batch(
+                items,
+                config,
+                workers=workers,
+                every=every,
+                annotate_dir=annotate_dir,
+                executor=options.executor,
+            ),
+            len(items),
+        )
+        return
+    cluster = dask_engine()
+    with contextlib.ExitStack() as stack:
+        if client is None:
+            cluster.check_batch(config, every=every)  # before a cluster starts
+            client = stack.enter_context(cluster.start_client(options.scheduler, workers=workers))
+        results = cluster.run_on_dask(
+            items,
+            config,
+            client,
+            every=every,
+            annotate_dir=annotate_dir,
+            ship_bytes=options.ship_bytes,
+        )
+        yield results, len(items)
+
+
+@dataclass(frozen=True)
+class _Engine:
+    engine: str = "local"
+    workers: int | None = None
+    scheduler: str | None = None
+    ship_bytes: bool = False
+    executor: Executor | Any | None = None
+
+    def __post_init__(self) -> None:
+        if self.engine not in ENGINES:
+            raise InvalidInputError(f"Expected engine 'local' or 'dask', got {self.engine!r}.")
 
 
 def detect_files(
@@ -157,20 +242,31 @@ def detect_files(
     force: bool = False,
     quiet: bool = False,
     warn: Callable[[str], None] = warn_stderr,
+    engine: str = "local",
+    scheduler: str | None = None,
+    ship_bytes: bool = False,
+    executor: Executor | Any | None = None,
 ) -> BatchSummary:
     """``posekit detect``: write one record per detection to ``out`` (a file, or ``-``).
 
-    ``fmt`` is ``"jsonl"`` or ``"csv"``; by default it follows ``out``'s suffix
+    ``fmt`` is ``"jsonl"``, ``"csv"`` or ``"parquet"``; by default it follows ``out``'s suffix
     (:func:`format_for`). Nothing is created before the configuration has been checked.
+
+    ``engine`` is ``"local"`` (``workers`` processes here) or ``"dask"``: the cluster of the
+    scheduler at ``scheduler`` (``tcp://HOST:8786``), or else a ``LocalCluster`` of
+    ``workers`` processes, started and shut down by the call; ``ship_bytes`` sends each image
+    to the workers from here (docs/scale.md). An ``executor`` (a
+    ``concurrent.futures.Executor`` whose workers ran
+    :func:`~posekit.engines.local.init_worker`, or a ``distributed.Client``) runs the batch
+    instead, and is left running.
     """
     fmt = format_for(out, fmt)
-    results, total = _prepare(inputs, config, workers, every, recursive)
-    stream, close = _open_output(out, force)
-    try:
-        return _drive(results, total, RecordWriter(stream, fmt), quiet=quiet, warn=warn)
-    finally:
-        if close:
-            stream.close()
+    options = _Engine(engine, workers, scheduler, ship_bytes, executor)
+    with (
+        _batch(inputs, config, options, every, recursive) as (results, total),
+        _output(out, fmt, force) as writer,
+    ):
+        return _drive(results, total, writer, quiet=quiet, warn=warn)
 
 
 def annotate_files(
@@ -184,17 +280,21 @@ def annotate_files(
     force: bool = False,
     quiet: bool = False,
     warn: Callable[[str], None] = warn_stderr,
+    engine: str = "local",
+    scheduler: str | None = None,
+    ship_bytes: bool = False,
+    executor: Executor | Any | None = None,
 ) -> BatchSummary:
-    """``posekit annotate``: annotated images under ``out_dir`` and ``out_dir/poses.jsonl``."""
+    """``posekit annotate``: annotated images under ``out_dir`` and ``out_dir/poses.jsonl``.
+
+    ``engine``, ``scheduler``, ``ship_bytes`` and ``executor`` as for :func:`detect_files`;
+    without ``ship_bytes`` Dask workers write the images into ``out_dir`` themselves.
+    """
     directory = Path(out_dir)
-    results, total = _prepare(inputs, config, workers, every, recursive, directory)
     records = directory / "poses.jsonl"
-    if records.exists() and not force:
-        raise OutputExistsError(f"{records}: already exists.")
-    try:
-        directory.mkdir(parents=True, exist_ok=True)
-        stream = records.open("w", encoding="utf-8")
-    except OSError as exc:
-        raise OutputError(f"{records}: cannot write the output: {exc.strerror or exc}.") from exc
-    with stream:
-        return _drive(results, total, RecordWriter(stream, "jsonl"), quiet=quiet, warn=warn)
+    options = _Engine(engine, workers, scheduler, ship_bytes, executor)
+    with _batch(inputs, config, options, every, recursive, directory) as (results, total):
+        if records.exists() and not force:
+            raise OutputExistsError(f"{records}: already exists.")
+        with _output(records, "jsonl", force=True) as writer:
+            return _drive(results, total, writer, quiet=quiet, warn=warn)

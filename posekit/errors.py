@@ -10,6 +10,7 @@ from __future__ import annotations
 
 __all__ = [
     "CameraFileError",
+    "EngineError",
     "ImageError",
     "InvalidInputError",
     "LayoutError",
@@ -58,3 +59,8 @@ class OutputError(PosekitError):
 
 class OutputExistsError(OutputError):
     """An output already exists and overwriting was not asked for."""
+
+
+class EngineError(PosekitError):
+    """A batch engine cannot run: an optional package is missing, a scheduler cannot be
+    reached or went away. The message names what is missing or the scheduler's address."""

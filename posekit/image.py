@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import cv2
 import numpy as np
@@ -11,29 +12,63 @@ import numpy.typing as npt
 
 from posekit.errors import ImageError
 
-__all__ = ["GrayImage", "load_image", "to_gray"]
+__all__ = ["GrayImage", "decode_image", "load_image", "read_image_bytes", "to_gray"]
 
 GrayImage = npt.NDArray[np.uint8]
 
 
 def load_image(path: str | Path) -> npt.NDArray[Any]:
     """Read an image file as OpenCV does (BGR, or gray, 8 or 16 bit), or raise ImageError."""
-    file = Path(path)
+    file = _check_file(Path(path))
+    image = _decode(file)
+    if image is None:
+        raise ImageError(f"{file}: not a readable image (corrupt, truncated or unknown format).")
+    with file.open("rb") as stream:
+        if _truncated_jpeg(stream):
+            raise ImageError(_TRUNCATED.format(file=file))
+    return image
+
+
+def read_image_bytes(path: str | Path) -> bytes:
+    """An image file's bytes, unread by OpenCV (to decode elsewhere with :func:`decode_image`),
+    or the ImageError :func:`load_image` raises for a missing or empty file."""
+    file = _check_file(Path(path))
+    try:
+        return file.read_bytes()
+    except OSError as exc:
+        raise ImageError(f"{file}: cannot read image: {exc.strerror}.") from exc
+
+
+def decode_image(data: bytes, source: str | Path) -> npt.NDArray[Any]:
+    """The image in a file's bytes, as :func:`load_image` reads the file itself: the same
+    pixels and the same errors, named by ``source``."""
+    if not data:
+        raise ImageError(f"{source}: empty file, not an image.")
+    try:
+        image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    except cv2.error as exc:
+        raise ImageError(f"{source}: not a readable image ({_cv2_reason(exc)}).") from exc
+    if image is None:
+        raise ImageError(f"{source}: not a readable image (corrupt, truncated or unknown format).")
+    if _truncated_jpeg(io.BytesIO(data)):
+        raise ImageError(_TRUNCATED.format(file=source))
+    return np.asarray(image)
+
+
+_TRUNCATED = (
+    "{file}: truncated JPEG (no end-of-image marker after the image data); "
+    "libjpeg decoded only part of it."
+)
+
+
+def _check_file(file: Path) -> Path:
     if not file.is_file():
         if not file.exists():
             raise ImageError(f"{file}: no such image file.")
         raise ImageError(f"{file}: not a file.")
     if file.stat().st_size == 0:
         raise ImageError(f"{file}: empty file, not an image.")
-    image = _decode(file)
-    if image is None:
-        raise ImageError(f"{file}: not a readable image (corrupt, truncated or unknown format).")
-    if _truncated_jpeg(file):
-        raise ImageError(
-            f"{file}: truncated JPEG (no end-of-image marker after the image data); "
-            "libjpeg decoded only part of it."
-        )
-    return image
+    return file
 
 
 def _decode(file: Path) -> npt.NDArray[Any] | None:
@@ -56,7 +91,7 @@ def _decode(file: Path) -> npt.NDArray[Any] | None:
 _JPEG_START, _JPEG_END, _JPEG_SCAN = b"\xff\xd8", b"\xff\xd9", b"\xff\xda"
 
 
-def _truncated_jpeg(file: Path) -> bool:
+def _truncated_jpeg(stream: BinaryIO) -> bool:
     """Whether a file is a JPEG whose image data has no end-of-image marker after it.
 
     libjpeg decodes a truncated file as far as it goes, pads the rest and only warns. The
@@ -64,14 +99,13 @@ def _truncated_jpeg(file: Path) -> bool:
     marker after the last start-of-scan, not at the very end. Costs one short read for a
     whole file.
     """
-    with file.open("rb") as stream:
-        if stream.read(2) != _JPEG_START:
-            return False
-        stream.seek(-2, 2)
-        if stream.read(2) == _JPEG_END:
-            return False
-        stream.seek(0)
-        data = stream.read()
+    if stream.read(2) != _JPEG_START:
+        return False
+    stream.seek(-2, 2)
+    if stream.read(2) == _JPEG_END:
+        return False
+    stream.seek(0)
+    data = stream.read()
     return data.rfind(_JPEG_END) < data.rfind(_JPEG_SCAN)
 
 

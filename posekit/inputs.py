@@ -17,7 +17,16 @@ import numpy.typing as npt
 
 from posekit.validation import check_int
 
-__all__ = ["IMAGE_SUFFIXES", "VIDEO_SUFFIXES", "Unit", "expand_inputs", "iter_units"]
+__all__ = [
+    "IMAGE_SUFFIXES",
+    "VIDEO_SUFFIXES",
+    "FrameRange",
+    "Unit",
+    "expand_inputs",
+    "frame_count",
+    "iter_units",
+    "read_frames",
+]
 
 IMAGE_SUFFIXES = frozenset(
     {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm", ".pnm"}
@@ -39,6 +48,9 @@ class Unit:
         The frame index within a video; None for an image file.
     image : ndarray or None
         The decoded frame of a video; None for a file read by the worker.
+    data : bytes or None
+        The file's bytes, read where the batch runs and shipped to a worker that cannot see
+        the file (``--ship-bytes``); None where the worker reads the file itself.
     error : str or None
         Why the input cannot be processed, when that is known before any worker sees it.
     """
@@ -47,6 +59,7 @@ class Unit:
     name: str
     frame: int | None = None
     image: npt.NDArray[np.uint8] | None = None
+    data: bytes | None = None
     error: str | None = None
 
     def where(self) -> str:
@@ -81,27 +94,98 @@ def expand_inputs(paths: Sequence[str | Path], *, recursive: bool = False) -> li
     return items
 
 
+@dataclass(frozen=True)
+class FrameRange:
+    """Frames ``start`` to ``stop`` (excluded; None: to the end) of a video, every ``every``-th
+    one counted from frame 0: what a worker that opens the video itself reads
+    (:func:`read_frames`). ``declared`` is the frame count the video declares, which an
+    open-ended range uses to split (declared counts can be short, so the last range reads on
+    to the end)."""
+
+    source: str
+    name: str
+    start: int
+    stop: int | None
+    every: int = 1
+    declared: int = 0
+
+    def where(self) -> str:
+        """The video and its frames, as messages name them."""
+        end = "the end" if self.stop is None else str(self.stop - 1)
+        return f"{self.source} frames {self.start} to {end}"
+
+    def split(self) -> list[FrameRange]:
+        """One range per frame it reads (to retry them one by one); the last stays open-ended,
+        as frame counts can be short."""
+        first = -(-self.start // self.every) * self.every
+        last = self.stop if self.stop is not None else max(first, self.declared)
+        singles = [
+            FrameRange(self.source, self.name, i, i + 1, self.every)
+            for i in range(first, last, self.every)
+        ]
+        if self.stop is None:
+            singles.append(FrameRange(self.source, self.name, last, None, self.every, last))
+        return singles
+
+
 def iter_units(items: Iterable[tuple[str, str]], *, every: int = 1) -> Iterator[Unit]:
     """One unit per image file, and one per ``every``-th frame of each video (read here)."""
     check_int(every, "every", 1)
     for source, name in items:
         if Path(source).suffix.lower() not in VIDEO_SUFFIXES:
             yield Unit(source, name)
-            continue
-        capture = cv2.VideoCapture(source)
+        else:
+            yield from read_frames(FrameRange(source, name, 0, None, every))
+
+
+def read_frames(frames: FrameRange) -> Iterator[Unit]:
+    """The units of a video's frames, decoded; a video OpenCV cannot open (or seek to
+    ``frames.start`` in) is one unit that carries the error."""
+    capture = cv2.VideoCapture(frames.source)
+    try:
         if not capture.isOpened():
-            yield Unit(source, name, error=f"{source}: not a readable video.")
-            continue
-        index = 0
-        try:
-            while True:
-                ok, frame = capture.read()
-                if not ok:
-                    break
-                if index % every == 0:
-                    stem = Path(name).with_suffix("")
-                    pixels = np.asarray(frame, dtype=np.uint8)
-                    yield Unit(source, f"{stem}/frame_{index:06d}.png", index, pixels)
-                index += 1
-        finally:
-            capture.release()
+            yield Unit(frames.source, frames.name, error=f"{frames.source}: not a readable video.")
+            return
+        index = frames.start
+        arrived = _seek(capture, index) if index > 0 else True
+        if arrived is None:
+            message = f"{frames.source}: cannot seek to frame {index}."
+            yield Unit(frames.source, frames.name, index, error=message)
+            return
+        if not arrived:
+            return  # the video ends before the range starts
+        stem = Path(frames.name).with_suffix("")
+        while frames.stop is None or index < frames.stop:
+            ok, frame = capture.read()
+            if not ok:
+                break
+            if index % frames.every == 0:
+                pixels = np.asarray(frame, dtype=np.uint8)
+                yield Unit(frames.source, f"{stem}/frame_{index:06d}.png", index, pixels)
+            index += 1
+    finally:
+        capture.release()
+
+
+def _seek(capture: cv2.VideoCapture, index: int) -> bool | None:
+    """Put the capture before frame ``index``: by OpenCV's frame-index seek where the video
+    reports that it arrived there, else by reading from the start. False if the video ends
+    before ``index``; None if it can be neither sought nor rewound."""
+    moved = capture.set(cv2.CAP_PROP_POS_FRAMES, index)
+    if moved and capture.get(cv2.CAP_PROP_POS_FRAMES) == index:
+        return True
+    capture.set(cv2.CAP_PROP_POS_FRAMES, 0)
+    if capture.get(cv2.CAP_PROP_POS_FRAMES) != 0:
+        return None
+    return all(capture.grab() for _ in range(index))
+
+
+def frame_count(source: str) -> int | None:
+    """The frame count a video declares (0 for none), or None when OpenCV cannot open it."""
+    capture = cv2.VideoCapture(source)
+    try:
+        if not capture.isOpened():
+            return None
+        return max(0, int(capture.get(cv2.CAP_PROP_FRAME_COUNT)))
+    finally:
+        capture.release()

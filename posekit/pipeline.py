@@ -22,7 +22,7 @@ from posekit.detection import Detection
 from posekit.draw import annotate
 from posekit.errors import PosekitError
 from posekit.families import Family
-from posekit.image import load_image
+from posekit.image import decode_image, load_image
 from posekit.inputs import Unit
 from posekit.layout import Body, Layout
 from posekit.locate import (
@@ -34,7 +34,7 @@ from posekit.locate import (
 from posekit.orientation import Orientation
 from posekit.records import body_record, camera_record, detection_record
 
-__all__ = ["DetectorConfig", "Pipeline", "UnitResult"]
+__all__ = ["DetectorConfig", "Pipeline", "UnitResult", "write_annotated"]
 
 #: What a bad input raises: posekit's own errors, the OS's and OpenCV's.
 INPUT_ERRORS = (PosekitError, OSError, cv2.error)
@@ -75,12 +75,14 @@ class DetectorConfig:
 
 @dataclass(frozen=True)
 class UnitResult:
-    """What one image gave: its records, or the reason it failed."""
+    """What one image gave: its records, or the reason it failed; and its annotated image
+    (output name, encoded file) where the worker returns it rather than writing it."""
 
     source: str
     frame: int | None
     records: tuple[dict[str, Any], ...] = ()
     error: str | None = None
+    annotated: tuple[str, bytes] | None = None
 
     @classmethod
     def failed(cls, unit: Unit, message: str) -> UnitResult:
@@ -90,17 +92,25 @@ class UnitResult:
 
 
 class Pipeline:
-    """A worker's detector, layout and annotation folder, and what it does with each image."""
+    """A worker's detector, layout and annotation folder, and what it does with each image.
+
+    With ``return_annotated``, annotated images come back in each result (encoded as their
+    output name's suffix says) for the caller to write under ``annotate_dir``, for workers
+    that cannot see that folder.
+    """
 
     def __init__(
         self,
         config: DetectorConfig,
         annotate_dir: str | Path | None = None,
         detector: Detector | None = None,
+        *,
+        return_annotated: bool = False,
     ) -> None:
         self.detector = detector if detector is not None else config.build()
         self.layout = config.layout
         self.annotate_dir = None if annotate_dir is None else Path(annotate_dir)
+        self.return_annotated = return_annotated
 
     def process(self, units: Sequence[Unit]) -> list[UnitResult]:
         """Several consecutive images, one result each in order; a bad one fails alone."""
@@ -110,7 +120,7 @@ class Pipeline:
             try:
                 if unit.error is not None:
                     raise PosekitError(unit.error)
-                image = unit.image if unit.image is not None else load_image(unit.source)
+                image = _pixels(unit)
                 found.append((i, image, self.detector.find_markers(image)))
             except INPUT_ERRORS as exc:
                 results[i] = UnitResult.failed(unit, str(exc))
@@ -149,9 +159,9 @@ class Pipeline:
             body_record(unit.source, unit.frame, body, orientation)
             for body, orientation in self._bodies(detections, camera)
         )
+        annotated = None
         if self.annotate_dir is not None:
             target = self.annotate_dir / unit.name
-            target.parent.mkdir(parents=True, exist_ok=True)
             drawn = annotate(
                 image if image.dtype == np.uint8 else _to8(image),
                 detections,
@@ -159,9 +169,14 @@ class Pipeline:
                 world2cam=None if located is None else located.world2cam,
                 world_axis_length=_world_axis_length(self.layout),
             )
-            if not cv2.imwrite(str(target), drawn):
-                raise PosekitError(f"{target}: could not write the annotated image.")
-        return UnitResult(unit.source, unit.frame, records)
+            if self.return_annotated:
+                ok, encoded = cv2.imencode(target.suffix, drawn)
+                if not ok:
+                    raise PosekitError(f"{target}: could not encode the annotated image.")
+                annotated = (unit.name, encoded.tobytes())
+            else:
+                write_annotated(target, drawn)
+        return UnitResult(unit.source, unit.frame, records, annotated=annotated)
 
     def _locate(self, detections: list[Detection], camera: Camera | None) -> CameraLocation | None:
         """The camera in the layout's world, when a layout is given and one of its tags is seen."""
@@ -187,6 +202,29 @@ class Pipeline:
                 continue  # a tag unseen, or an id seen twice (two families): no record
             out.append((body, body_orientation(mine, body=body, camera=camera)))
         return out
+
+
+def write_annotated(target: Path, image: npt.NDArray[Any] | bytes) -> None:
+    """Write an annotated image (pixels, or a file's encoded bytes), making its folder."""
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        if isinstance(image, bytes):
+            target.write_bytes(image)
+            return
+        written = cv2.imwrite(str(target), image)
+    except OSError as exc:
+        raise PosekitError(f"{target}: could not write the annotated image: {exc}.") from exc
+    if not written:
+        raise PosekitError(f"{target}: could not write the annotated image.")
+
+
+def _pixels(unit: Unit) -> npt.NDArray[Any]:
+    """A unit's image: a video frame's pixels, shipped bytes decoded, or the file read."""
+    if unit.image is not None:
+        return unit.image
+    if unit.data is not None:
+        return decode_image(unit.data, unit.source)
+    return load_image(unit.source)
 
 
 def _world_axis_length(layout: Layout | None) -> float:

@@ -6,13 +6,14 @@ import csv
 import io
 import json
 from collections.abc import Iterable, Iterator
-from typing import Any, TextIO
+from pathlib import Path
+from typing import Any, BinaryIO, TextIO
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from posekit.detection import Detection
-from posekit.errors import InvalidInputError
+from posekit.errors import InvalidInputError, OutputError
 from posekit.layout import Body
 from posekit.locate import CameraLocation
 from posekit.orientation import Orientation
@@ -23,11 +24,13 @@ __all__ = [
     "CAMERA_SCHEMA",
     "CSV_COLUMNS",
     "DETECTION_SCHEMA",
+    "ParquetWriter",
     "RecordWriter",
     "body_record",
     "camera_record",
     "detection_record",
     "flatten_record",
+    "parquet_schema",
     "wpilib_camera_pose",
 ]
 
@@ -216,6 +219,11 @@ CSV_COLUMNS = (
 
 def flatten_record(record: dict[str, Any]) -> dict[str, Any]:
     """The CSV row of a record (empty cells where there is no pose)."""
+    return {c: ("" if value is None else value) for c, value in _flat(record).items()}
+
+
+def _flat(record: dict[str, Any]) -> dict[str, Any]:
+    """A detection record's CSV columns, None where there is no value."""
     row: dict[str, Any] = {k: record.get(k) for k in ("schema", "image", "frame", "family", "id")}
     for i, (x, y) in enumerate(record["corners"]):
         row[f"c{i}x"], row[f"c{i}y"] = x, y
@@ -256,7 +264,7 @@ def flatten_record(record: dict[str, Any]) -> dict[str, Any]:
             row["alt_tx"], row["alt_ty"], row["alt_tz"] = alt["t"]
             row["alt_rvec_x"], row["alt_rvec_y"], row["alt_rvec_z"] = alt["rvec"]
             row["alt_reprojection_error_px"] = alt["reprojection_error_px"]
-    return {c: ("" if row.get(c) is None else row[c]) for c in CSV_COLUMNS}
+    return {c: row.get(c) for c in CSV_COLUMNS}
 
 
 #: Records are trees of dicts, lists and numbers: no cycles to check for.
@@ -286,6 +294,74 @@ class RecordWriter:
             else:
                 self.stream.write(_JSON.encode(record) + "\n")
             self.count += 1
+
+
+#: Parquet column types by CSV column (docs/output.md): these are strings, integers and booleans;
+#: every other column is float64. Empty CSV cells are nulls.
+PARQUET_STRINGS = ("schema", "image", "family", "resolved_by")
+PARQUET_INTEGERS = ("frame", "id", "hamming")
+PARQUET_BOOLEANS = ("refined", "ambiguous")
+
+#: Rows per Parquet row group: the writer holds at most this many rows.
+PARQUET_ROW_GROUP = 16384
+
+
+class ParquetWriter:
+    """Write detection records as Parquet rows: the CSV columns, typed (needs pyarrow, the
+    ``posekit[parquet]`` extra). Camera and body records are not rows; use JSON Lines.
+
+    ``sink`` is a path or a binary stream. :meth:`close` writes the file's footer.
+    """
+
+    def __init__(self, sink: str | Path | BinaryIO) -> None:
+        try:
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+        except ImportError as exc:
+            raise OutputError(
+                f"Parquet output needs pyarrow ({exc}): pip install 'posekit[parquet]'."
+            ) from exc
+        self._pa = pa
+        self.schema = parquet_schema()
+        self._writer = pq.ParquetWriter(sink, self.schema, compression="zstd")
+        self._rows: list[dict[str, Any]] = []
+        self.count = 0
+
+    def write(self, records: Iterable[dict[str, Any]]) -> None:
+        for record in records:
+            if record.get("schema") != DETECTION_SCHEMA:
+                continue
+            self._rows.append(_flat(record))
+            self.count += 1
+            if len(self._rows) >= PARQUET_ROW_GROUP:
+                self._flush()
+
+    def _flush(self) -> None:
+        if self._rows:
+            table = self._pa.Table.from_pylist(self._rows, schema=self.schema)
+            self._writer.write_table(table)
+            self._rows = []
+
+    def close(self) -> None:
+        """Write what is buffered and the footer."""
+        self._flush()
+        self._writer.close()
+
+
+def parquet_schema() -> Any:
+    """The ``pyarrow.Schema`` of :class:`ParquetWriter`'s rows."""
+    import pyarrow as pa
+
+    def kind(column: str) -> Any:
+        if column in PARQUET_STRINGS:
+            return pa.string()
+        if column in PARQUET_INTEGERS:
+            return pa.int64()
+        if column in PARQUET_BOOLEANS:
+            return pa.bool_()
+        return pa.float64()
+
+    return pa.schema([(column, kind(column)) for column in CSV_COLUMNS])
 
 
 def read_jsonl(stream: io.TextIOBase | TextIO) -> Iterator[dict[str, Any]]:

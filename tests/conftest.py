@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import io
+import os
+import signal
+import threading
+import time
 from pathlib import Path
 
 import cv2
@@ -13,6 +18,7 @@ import posekit
 from data_synth.render import TagTruth, render_scene
 from data_synth.spec import CameraSpec, SceneSpec, TagSpec, as_mat3, as_vec3
 from posekit import Layout, Transform
+from posekit.records import read_jsonl
 
 REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
 
@@ -135,3 +141,62 @@ def pose_of(det: posekit.Detection) -> posekit.TagPose:
     """A detection's pose, for detections made with a camera and a size."""
     assert det.pose is not None, (det.family, det.id)
     return det.pose
+
+
+# Processes: killing batch workers for real (Linux /proc) -------------------------------------
+
+
+def descendants(pid: int) -> list[int]:
+    """Every process below ``pid`` (the fork server and its pool workers among them)."""
+    children: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        children.setdefault(int(fields[1]), []).append(int(entry.name))
+    out, todo = [], [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            out.append(child)
+            todo.append(child)
+    return out
+
+
+def holding(pid: int, target: Path) -> bool:
+    """Whether process ``pid`` has ``target`` open."""
+    try:
+        return any(os.readlink(fd) == str(target) for fd in Path(f"/proc/{pid}/fd").iterdir())
+    except OSError:
+        return False
+
+
+class Killer(threading.Thread):
+    """SIGKILLs any process under ``root`` that opens ``target``, up to ``times`` times."""
+
+    def __init__(self, root: int, target: Path, times: int) -> None:
+        super().__init__(daemon=True)
+        self.root, self.target, self.times = root, target.resolve(), times
+        self.killed = 0
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        while not self.stop.is_set() and self.killed < self.times:
+            for pid in descendants(self.root):
+                if holding(pid, self.target):
+                    os.kill(pid, signal.SIGKILL)
+                    self.killed += 1
+                    while holding(pid, self.target):
+                        time.sleep(0.001)
+                    break
+            time.sleep(0.0005)
+
+
+def per_image(out: Path) -> dict[str, list[tuple[int, tuple[float, ...]]]]:
+    found: dict[str, list[tuple[int, tuple[float, ...]]]] = {}
+    for record in read_jsonl(io.StringIO(out.read_text())):
+        corners = tuple(np.ravel(record["corners"]).tolist())
+        found.setdefault(Path(record["image"]).name, []).append((record["id"], corners))
+    return found

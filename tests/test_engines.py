@@ -2,14 +2,10 @@
 
 from __future__ import annotations
 
-import io
 import os
 import shutil
-import signal
 import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
 
 import cv2
@@ -17,60 +13,11 @@ import numpy as np
 import pytest
 
 from data_synth.dataset import write_dataset
-from posekit.records import read_jsonl
-from tests.conftest import imread
+from tests.conftest import Killer, descendants, imread, per_image
 
 pytestmark = pytest.mark.skipif(
     not Path("/proc/self/fd").is_dir(), reason="finds worker processes through Linux's /proc"
 )
-
-
-def descendants(pid: int) -> list[int]:
-    """Every process below ``pid`` (the fork server and its pool workers among them)."""
-    children: dict[int, list[int]] = {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        children.setdefault(int(fields[1]), []).append(int(entry.name))
-    out, todo = [], [pid]
-    while todo:
-        for child in children.get(todo.pop(), []):
-            out.append(child)
-            todo.append(child)
-    return out
-
-
-def holding(pid: int, target: Path) -> bool:
-    """Whether process ``pid`` has ``target`` open."""
-    try:
-        return any(os.readlink(fd) == str(target) for fd in Path(f"/proc/{pid}/fd").iterdir())
-    except OSError:
-        return False
-
-
-class Killer(threading.Thread):
-    """SIGKILLs any process under ``root`` that opens ``target``, up to ``times`` times."""
-
-    def __init__(self, root: int, target: Path, times: int) -> None:
-        super().__init__(daemon=True)
-        self.root, self.target, self.times = root, target.resolve(), times
-        self.killed = 0
-        self.stop = threading.Event()
-
-    def run(self) -> None:
-        while not self.stop.is_set() and self.killed < self.times:
-            for pid in descendants(self.root):
-                if holding(pid, self.target):
-                    os.kill(pid, signal.SIGKILL)
-                    self.killed += 1
-                    while holding(pid, self.target):
-                        time.sleep(0.001)
-                    break
-            time.sleep(0.0005)
 
 
 @pytest.fixture(scope="module")
@@ -93,14 +40,6 @@ def detect(folder: Path, out: Path) -> subprocess.Popen[str]:
         stderr=subprocess.PIPE,
         text=True,
     )
-
-
-def per_image(out: Path) -> dict[str, list[tuple[int, tuple[float, ...]]]]:
-    found: dict[str, list[tuple[int, tuple[float, ...]]]] = {}
-    for record in read_jsonl(io.StringIO(out.read_text())):
-        corners = tuple(np.ravel(record["corners"]).tolist())
-        found.setdefault(Path(record["image"]).name, []).append((record["id"], corners))
-    return found
 
 
 @pytest.mark.parametrize("kills", [1, 2])

@@ -26,6 +26,7 @@ from typing import Any
 import cv2
 
 from posekit.detect import Detector
+from posekit.errors import EngineError
 from posekit.inputs import Unit, iter_units
 from posekit.pipeline import DetectorConfig, Pipeline, UnitResult
 from posekit.validation import check_int
@@ -33,6 +34,7 @@ from posekit.validation import check_int
 __all__ = [
     "CHUNK",
     "InlineExecutor",
+    "as_client",
     "init_worker",
     "keep_freed_memory",
     "process_chunk",
@@ -181,6 +183,20 @@ def _retry_alone(pool: _Pool, chunk: Sequence[Unit]) -> Iterator[UnitResult]:
             pool.restart()
 
 
+def as_client(executor: Any) -> Any:
+    """The Dask client behind ``executor`` (a ``distributed.Client`` or the executor its
+    ``get_executor()`` returns), or None for any other executor."""
+    module = type(executor).__module__
+    if not module.startswith("distributed"):
+        return None
+    if hasattr(executor, "submit") and hasattr(executor, "register_plugin"):
+        return executor
+    client = getattr(executor, "_client", None)
+    if client is None:
+        raise EngineError(f"Expected a distributed.Client or its executor, got {type(executor)}.")
+    return client
+
+
 def check_batch(config: DetectorConfig, *, workers: int = 1, every: int = 1) -> Detector:
     """The detector a configuration builds, or a :class:`~posekit.errors.PosekitError` for a
     configuration no worker could use.
@@ -219,9 +235,11 @@ def run_batch(
         For videos, every ``every``-th frame.
     annotate_dir : path, optional
         Write each image annotated under this folder.
-    executor : concurrent.futures.Executor, optional
+    executor : concurrent.futures.Executor or distributed.Client, optional
         Run the tasks here instead; its workers must have run :func:`init_worker`. A broken
-        executor of the caller's is not replaced.
+        executor of the caller's is not replaced. A Dask ``distributed.Client`` (or the
+        executor of its ``get_executor()``) runs the batch on its cluster instead
+        (:func:`posekit.engines.cluster.run_on_dask`, which sets up its workers itself).
 
     Returns
     -------
@@ -234,6 +252,14 @@ def run_batch(
     rather than faulted in afresh for every image (:func:`keep_freed_memory`); the in-process
     worker does so in the calling process.
     """
+    client = as_client(executor) if executor is not None else None
+    if client is not None:
+        from posekit.engines import dask_engine
+
+        results: Iterator[UnitResult] = dask_engine().run_on_dask(
+            items, config, client, every=every, annotate_dir=annotate_dir
+        )
+        return results
     detector = check_batch(config, workers=workers, every=every)
     out_dir = None if annotate_dir is None else str(annotate_dir)
     return _results(items, config, workers, every, out_dir, executor, detector)
