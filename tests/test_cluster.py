@@ -30,7 +30,10 @@ from posekit.engines import run_batch
 from posekit.inputs import expand_inputs
 from tests.conftest import Killer, imread, per_image
 
-distributed = pytest.importorskip("distributed", reason="the Dask engine needs posekit[dask]")
+pytest.importorskip("distributed", reason="the Dask engine needs posekit[dask]")
+import distributed
+from distributed import Client
+
 pytestmark = pytest.mark.skipif(
     not Path("/proc/self/fd").is_dir(), reason="finds worker processes through Linux's /proc"
 )
@@ -49,7 +52,7 @@ def folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
     cv2.imwrite(str(data / "images" / f"{images[5].stem}_big.png"), cv2.add(big, noise))
     (data / "images" / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\nnot really")
     video = cv2.VideoWriter(
-        str(data / "clip.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (1280, 720)
+        str(data / "clip.mp4"), cv2.VideoWriter.fourcc(*"mp4v"), 30.0, (1280, 720)
     )
     for i in range(30):
         video.write(imread(images[i % len(images)]))
@@ -58,7 +61,7 @@ def folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def client() -> Iterator[distributed.Client]:
+def client() -> Iterator[Client]:
     with (
         distributed.LocalCluster(
             n_workers=2,
@@ -98,7 +101,7 @@ def finish(process: subprocess.Popen[str]) -> tuple[int, str]:
 
 @pytest.mark.parametrize("fmt", ["jsonl", "csv"])
 def test_dask_writes_what_local_writes_byte_for_byte(
-    folder: Path, client: distributed.Client, tmp_path: Path, monkeypatch, fmt: str
+    folder: Path, client: Client, tmp_path: Path, monkeypatch, fmt: str
 ) -> None:
     """Images, a video in several frame ranges (every 3rd frame), a corrupt and a missing
     input: the same bytes as the local engine, the same failures named."""
@@ -116,7 +119,7 @@ def test_dask_writes_what_local_writes_byte_for_byte(
     assert outputs[0].count(b"clip.mp4") >= 10  # frames 0, 3, ..., 27 of the video
 
 
-def test_run_batch_takes_a_client_or_its_executor(folder: Path, client: distributed.Client):
+def test_run_batch_takes_a_client_or_its_executor(folder: Path, client: Client):
     items = expand_inputs([str(folder / "images")])
     local = list(run_batch(items, config(folder)))
     assert list(run_batch(items, config(folder), executor=client)) == local
@@ -133,7 +136,7 @@ def test_video_ranges_read_every_frame_once(folder: Path, client, monkeypatch) -
     monkeypatch.setattr("posekit.engines.cluster.VIDEO_TASK_FRAMES", 4)
     tasks = list(iter_tasks([(str(folder / "clip.mp4"), "clip.mp4")], every=2))
     assert all(isinstance(t, FrameRange) for t in tasks) and len(tasks) == 4
-    assert tasks[-1].stop is None  # the last range reads on to the end
+    assert isinstance(tasks[-1], FrameRange) and tasks[-1].stop is None  # reads to the end
     results = list(run_batch([(str(folder / "clip.mp4"), "clip.mp4")], config(folder), every=2))
     frames = [r.frame for r in results]
     assert frames == list(range(0, 30, 2))

@@ -216,7 +216,7 @@ def run_batch(
     workers: int = 1,
     every: int = 1,
     annotate_dir: str | Path | None = None,
-    executor: Executor | None = None,
+    executor: Executor | Any | None = None,
 ) -> Iterator[UnitResult]:
     """Process inputs in order: one result per image or video frame.
 
