@@ -11,6 +11,7 @@ nav:
   - Calibration files: cameras.md
   - Layouts: layouts.md
   - Output formats: output.md
+  - Dask clusters: scale.md
   - API reference:
       - posekit: api/posekit.md
       - Detection backends: api/backends.md

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from posekit.errors import CameraFileError, InvalidInputError
+from posekit.errors import CameraFileError, InvalidInputError, OutputError
 from posekit.validation import FloatArray, as_float_array, check_trailing_shape
 
 __all__ = ["Camera", "DistortionModel", "check_hfov", "corners_jacobian", "point_jacobian"]
@@ -404,8 +404,18 @@ class Camera:
         ----------
         path : str or Path
             ``.yaml``/``.yml``, ``.xml`` or ``.json``; :meth:`from_file` reads it back.
+
+        Raises
+        ------
+        OutputError
+            The file cannot be created (no such folder, no permission, an unknown suffix).
         """
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+        try:
+            fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+        except cv2.error as exc:
+            raise OutputError(f"{path}: cannot write a camera file: {exc.err}.") from exc
+        if not fs.isOpened():
+            raise OutputError(f"{path}: cannot write a camera file (does its folder exist?).")
         try:
             if self.width is not None and self.height is not None:
                 fs.write("image_width", self.width)

@@ -214,3 +214,15 @@ def test_malformed_opencv_matrix_node(tmp_path: Path) -> None:
     )
     with pytest.raises(CameraFileError, match=r"broken.yml: key 'camera_matrix': expected"):
         Camera.from_file(path)
+
+
+def test_to_file_into_a_missing_folder_names_the_file(tmp_path) -> None:
+    """Used to raise cv2.error 'Emitter is not available' from FileStorage.write."""
+    from posekit.errors import OutputError
+
+    camera = Camera(np.array([[900.0, 0, 640], [0, 900.0, 360], [0, 0, 1]]))
+    target = tmp_path / "missing" / "camera.yaml"
+    with pytest.raises(OutputError, match=r"missing/camera\.yaml: cannot write a camera file"):
+        camera.to_file(target)
+    camera.to_file(tmp_path / "camera.yaml")
+    assert Camera.from_file(tmp_path / "camera.yaml").K[0, 0] == 900.0

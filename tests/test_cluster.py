@@ -7,6 +7,7 @@ killed with SIGKILL.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
@@ -68,7 +69,7 @@ def client() -> Iterator[Client]:
             threads_per_worker=1,
             processes=True,
             host="127.0.0.1",
-            dashboard_address=None,
+            dashboard_address=":0",
         ) as cluster,
         distributed.Client(cluster) as client,
     ):
@@ -146,11 +147,10 @@ def test_video_ranges_read_every_frame_once(folder: Path, client, monkeypatch) -
     assert list(on_dask) == results
 
 
-@pytest.fixture
-def dask_commands(tmp_path: Path) -> Iterator[str]:
-    """A scheduler and a single-threaded worker started with the ``dask`` command, in a
-    folder of their own (they see none of the test's relative paths)."""
-    home = tmp_path / "cluster-home"
+@contextlib.contextmanager
+def dask_commands(home: Path, *worker_options: str) -> Iterator[str]:
+    """A scheduler and a worker started with the ``dask`` command, in a folder of their own
+    (they see none of the test's relative paths); the scheduler's address."""
     home.mkdir()
     info = home / "scheduler.json"
     scheduler = subprocess.Popen(
@@ -165,8 +165,8 @@ def dask_commands(tmp_path: Path) -> Iterator[str]:
         while not info.exists() and time.monotonic() < deadline:
             time.sleep(0.1)
         worker = subprocess.Popen(
-            [str(DASK), "worker", "--scheduler-file", str(info), "--nthreads", "1"]
-            + ["--no-dashboard", "--local-directory", str(home)],
+            [str(DASK), "worker", "--scheduler-file", str(info), "--no-dashboard"]
+            + ["--local-directory", str(home), *worker_options],
             cwd=home,
             stderr=subprocess.DEVNULL,
         )
@@ -181,11 +181,15 @@ def dask_commands(tmp_path: Path) -> Iterator[str]:
                 process.wait(timeout=30)
 
 
-def test_ship_bytes_serves_workers_that_cannot_see_the_files(
-    folder: Path, tmp_path: Path, dask_commands: str
-) -> None:
+def test_ship_bytes_serves_workers_that_cannot_see_the_files(folder: Path, tmp_path: Path):
     """Relative input paths the worker cannot resolve: every image fails by name without
-    --ship-bytes; with it, the records and the annotated images are the local engine's."""
+    --ship-bytes; with it, the records and the annotated images are the local engine's. The
+    worker runs two threads: each builds its own detector."""
+    with dask_commands(tmp_path / "cluster", "--nthreads", "2") as address:
+        ship_bytes(folder, tmp_path, address)
+
+
+def ship_bytes(folder: Path, tmp_path: Path, dask_commands: str) -> None:
     work = tmp_path / "work"
     shutil.copytree(folder / "images", work / "images")
     shutil.copy(folder / "camera.yaml", work / "camera.yaml")
@@ -263,6 +267,26 @@ def test_a_killed_dask_worker_loses_and_duplicates_nothing(
         ]
         del expected[big.name]
         assert per_image(tmp_path / "killed.jsonl") == expected
+
+
+def test_a_worker_of_another_posekit_version_is_refused(folder: Path, tmp_path: Path) -> None:
+    """Tasks name posekit's functions: a worker with another version would run other code.
+    The batch stops before any task, in one line naming both versions."""
+    (tmp_path / "other_version.py").write_text("import posekit\nposekit.__version__ = '0.0.1'\n")
+    options = ("--nthreads", "1", "--preload", str(tmp_path / "other_version.py"))
+    with dask_commands(tmp_path / "cluster", *options) as address:
+        out = tmp_path / "none.jsonl"
+        done = subprocess.run(
+            [sys.executable, "-m", "posekit_cli", "detect", str(folder / "images"), "--out"]
+            + [str(out), "--scheduler", address],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+    assert done.returncode == 2, done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert "cannot set up posekit" in done.stderr and "got 0.0.1" in done.stderr, done.stderr
+    assert "Traceback" not in done.stderr
 
 
 def test_parquet_holds_the_csv_columns_typed(folder: Path, tmp_path: Path) -> None:

@@ -1,7 +1,7 @@
 """The Dask engine: a batch's tasks on a Dask cluster, every result taken exactly once, in order.
 
-A task is a few consecutive images (:data:`~posekit.engines.local.CHUNK`, read by the worker
-from their paths, or shipped as bytes) or a range of a video's frames (the worker opens the
+A task is a few consecutive images (:data:`IMAGES_PER_TASK`, read by the worker from their
+paths, or shipped as bytes) or a range of a video's frames (the worker opens the
 video and seeks to it), so that a video is never shipped whole. Each worker process gets a
 :class:`PosekitWorker` plugin (``client.register_plugin``, which Dask also applies to workers
 that replace dead ones); the plugin builds one :class:`~posekit.pipeline.Pipeline` per worker
@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import threading
 import uuid
 from collections import deque
@@ -27,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import cv2
+import dask
 from distributed import (
     CancelledError,
     Client,
@@ -38,6 +40,7 @@ from distributed import (
     get_worker,
 )
 
+import posekit
 from posekit.engines.local import _DIED, CHUNK, check_batch, keep_freed_memory
 from posekit.errors import EngineError, ImageError, PosekitError
 from posekit.image import read_image_bytes
@@ -45,6 +48,7 @@ from posekit.inputs import VIDEO_SUFFIXES, FrameRange, Unit, frame_count, read_f
 from posekit.pipeline import DetectorConfig, Pipeline, UnitResult, write_annotated
 
 __all__ = [
+    "IMAGES_PER_TASK",
     "VIDEO_TASK_FRAMES",
     "PosekitWorker",
     "iter_tasks",
@@ -52,6 +56,11 @@ __all__ = [
     "run_task",
     "start_client",
 ]
+
+#: Images per task: refined :data:`~posekit.engines.local.CHUNK` at a time, as the local
+#: engine refines them (the same records), but sent four chunks at a time, so that the
+#: scheduler's and the client's work per task is spread over more images.
+IMAGES_PER_TASK = 4 * CHUNK
 
 #: Frames of a video read per task (of those kept by ``every``): enough that the seek which
 #: starts a task (back to a key frame, then decoding forward) is a small part of it.
@@ -70,9 +79,14 @@ Task = list[Unit] | FrameRange
 class PosekitWorker(WorkerPlugin):
     """A Dask worker plugin: the batch's configuration, and one pipeline per worker thread.
 
-    ``setup`` runs on every worker the plugin reaches, replacement workers included: it makes
+    ``setup`` runs on every worker the plugin reaches, replacement workers included. It checks
+    that the worker runs the client's posekit version, makes
     OpenCV single-threaded (the worker's threads are the parallelism) and keeps freed memory
-    for the next image (:func:`~posekit.engines.local.keep_freed_memory`).
+    for the next image (:func:`~posekit.engines.local.keep_freed_memory`). Dask's nanny starts
+    each worker with ``MALLOC_TRIM_THRESHOLD_=65536`` (its
+    ``distributed.nanny.pre-spawn-environ``), which hands freed pages back after every image:
+    the worker computed 27 % slower than the local engine's with it (bench/scale.py). That
+    setting is overridden where it is Dask's own; one the user exported is left alone.
     """
 
     def __init__(
@@ -81,6 +95,7 @@ class PosekitWorker(WorkerPlugin):
         self.config = config
         self.annotate_dir = annotate_dir
         self.return_annotated = return_annotated
+        self.version = posekit.__version__
         self._local = threading.local()
 
     def __getstate__(self) -> dict[str, Any]:
@@ -91,8 +106,13 @@ class PosekitWorker(WorkerPlugin):
         self._local = threading.local()
 
     def setup(self, worker: Worker) -> None:
+        if posekit.__version__ != self.version:
+            raise EngineError(
+                f"Expected posekit {self.version} on Dask worker {worker.address} (the "
+                f"client's), got {posekit.__version__}."
+            )
         cv2.setNumThreads(1)
-        keep_freed_memory()
+        keep_freed_memory(ignore=_dask_environment())
 
     def teardown(self, worker: Worker) -> None:
         self._local = threading.local()
@@ -106,6 +126,12 @@ class PosekitWorker(WorkerPlugin):
             )
             self._local.pipeline = pipeline
         return pipeline
+
+
+def _dask_environment() -> list[str]:
+    """The variables of this process's environment that are the values Dask's nanny sets."""
+    preset = dask.config.get("distributed.nanny.pre-spawn-environ", default={}) or {}
+    return [key for key, value in preset.items() if os.environ.get(key) == str(value)]
 
 
 def run_task(plugin: str, task: Task) -> list[UnitResult]:
@@ -133,24 +159,24 @@ def run_task(plugin: str, task: Task) -> list[UnitResult]:
 def iter_tasks(
     items: Iterable[tuple[str, str]], *, every: int = 1, ship_bytes: bool = False
 ) -> Iterator[Task]:
-    """The tasks of a batch, in input order: images in groups of
-    :data:`~posekit.engines.local.CHUNK`, each video in ranges of :data:`VIDEO_TASK_FRAMES`
+    """The tasks of a batch, in input order: images in groups of :data:`IMAGES_PER_TASK`,
+    each video in ranges of :data:`VIDEO_TASK_FRAMES`
     kept frames (the last one open-ended) that the worker reads. With ``ship_bytes`` the
     images' bytes are read here and each video is decoded here, its frames sent in groups of
-    ``CHUNK``, so that the workers need no access to the inputs."""
+    ``IMAGES_PER_TASK``, so that the workers need no access to the inputs."""
     chunk: list[Unit] = []
     span = VIDEO_TASK_FRAMES * every
     for source, name in items:
         if Path(source).suffix.lower() not in VIDEO_SUFFIXES:
             chunk.append(_image_unit(source, name, ship_bytes))
-            if len(chunk) == CHUNK:
+            if len(chunk) == IMAGES_PER_TASK:
                 yield chunk
                 chunk = []
             continue
         if ship_bytes:  # the workers may not see the video: its frames go from here
             for unit in read_frames(FrameRange(source, name, 0, None, every)):
                 chunk.append(unit)
-                if len(chunk) == CHUNK:
+                if len(chunk) == IMAGES_PER_TASK:
                     yield chunk
                     chunk = []
             continue
@@ -195,7 +221,7 @@ def start_client(scheduler: str | None = None, *, workers: int = 1) -> Iterator[
         threads_per_worker=1,
         processes=True,
         host="127.0.0.1",
-        dashboard_address=None,
+        dashboard_address=":0",  # a free port: no clash with another cluster
         silence_logs=logging.ERROR,
     )
     with cluster, Client(cluster) as client:
@@ -257,6 +283,12 @@ def _results(
         client.register_plugin(PosekitWorker(config, out_dir, ship_bytes), name=batch)
     except OSError as exc:
         raise EngineError(f"{_scheduler(client)}: the Dask scheduler went away: {exc}") from exc
+    except Exception as exc:  # raised on a worker: posekit missing there, another version
+        raise EngineError(
+            f"{_scheduler(client)}: a Dask worker cannot set up posekit "
+            f"({type(exc).__name__}: {exc}); install posekit {posekit.__version__} where "
+            "`dask worker` runs."
+        ) from exc
     pending: deque[tuple[Task, Future[list[UnitResult]]]] = deque()
     window = _window(client)
     try:

@@ -73,7 +73,7 @@ _TRIM_THRESHOLD = 32 << 20
 _MMAP_THRESHOLD = 16 << 20
 
 
-def keep_freed_memory() -> bool:
+def keep_freed_memory(ignore: Iterable[str] = ()) -> bool:
     """On glibc, keep freed memory in the heap for the next image instead of handing it back.
 
     By default glibc returns the top of the heap to the kernel whenever more than about twice
@@ -82,10 +82,13 @@ def keep_freed_memory() -> bool:
     come back as fresh pages that fault in one by one: about 430 page faults and 0.6 ms per
     image in bench/pipeline.py. With these thresholds the worker keeps up to 32 MiB freed for
     reuse; its memory stays flat. Left alone where the user tunes malloc
-    (``MALLOC_*_`` variables, ``GLIBC_TUNABLES``) and off glibc. Returns whether it was set.
+    (``MALLOC_*_`` variables, ``GLIBC_TUNABLES``; those named in ``ignore`` aside, such as
+    the one a Dask nanny sets for every worker) and off glibc. Returns whether it was set.
     """
+    skip = set(ignore)
     if not sys.platform.startswith("linux") or any(
-        key.startswith("MALLOC_") or key == "GLIBC_TUNABLES" for key in os.environ
+        (key.startswith("MALLOC_") or key == "GLIBC_TUNABLES") and key not in skip
+        for key in os.environ
     ):
         return False
     try:
