@@ -9,14 +9,31 @@ from typing import Any
 
 import cv2
 import numpy as np
+import yaml
 
 from data_synth.presets import get_preset, make_scenes
 from data_synth.render import TagTruth, render_scene
+from data_synth.room import room_specs
 from data_synth.sequence import sequence_specs
 from data_synth.spec import SceneSpec
 from posekit.errors import OutputExistsError, PosekitError
+from posekit.transform import Transform
 
-__all__ = ["TruthImage", "dataset_specs", "read_truth", "write_dataset", "write_sequence"]
+__all__ = [
+    "TruthImage",
+    "dataset_specs",
+    "read_truth",
+    "read_walk",
+    "write_dataset",
+    "write_room",
+    "write_sequence",
+]
+
+#: A room's true layout and its walk, beside truth.jsonl (``write_room``).
+ROOM_LAYOUT = "truth_layout.yaml"
+ROOM_WALK = "walk.jsonl"
+#: ... and the tags' sizes, as ``--sizes`` reads them.
+ROOM_SIZES = "sizes.yaml"
 
 
 @dataclass(frozen=True)
@@ -66,6 +83,54 @@ def write_sequence(
     """
     specs = sequence_specs(kind, frames, seed)
     return _write(Path(out), specs, kind, seed, force, frames=True)
+
+
+def write_room(
+    *,
+    out: str | Path,
+    views: int,
+    seed: int = 0,
+    walk_seed: int | None = None,
+    noise_seed: int | None = None,
+    force: bool = False,
+) -> Path:
+    """Render a walk through a room (:mod:`data_synth.room`) into ``out``.
+
+    As :func:`write_dataset` (each truth line's ``frame`` is the view's index), and beside it
+    ``truth_layout.yaml`` (the room's true layout, posekit's layout format), ``sizes.yaml``
+    (each tag's size, for ``--sizes``) and ``walk.jsonl`` (each view's image and
+    ``cam2world``). Returns the truth file's path.
+    """
+    room, specs = room_specs(views, seed, walk_seed=walk_seed, noise_seed=noise_seed)
+    folder = Path(out)
+    path = _write(folder, specs, "room", seed, force, frames=True)
+    (folder / ROOM_LAYOUT).write_text(yaml.safe_dump(room.layout.as_dict(), sort_keys=False))
+    sizes = {f"{tag.family}:{tag.id}": tag.size for tag in room.layout}
+    (folder / ROOM_SIZES).write_text(yaml.safe_dump(sizes, sort_keys=False))
+    lines = [
+        json.dumps(
+            {
+                "frame": view,
+                "image": f"images/room_{seed:04d}_{view:05d}.png",
+                "cam2world": {"R": cam2world.R.tolist(), "t": cam2world.t.tolist()},
+            }
+        )
+        for view, cam2world in enumerate(room.cam2world)
+    ]
+    (folder / ROOM_WALK).write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path
+
+
+def read_walk(folder: str | Path) -> list[tuple[str, Transform]]:
+    """A room folder's views: (image, ``cam2world``), in walk order."""
+    path = Path(folder) / ROOM_WALK
+    if not path.is_file():
+        raise PosekitError(f"{path}: no such file; is {folder} a room made by posekit synth?")
+    out = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        entry = json.loads(line)
+        out.append((entry["image"], Transform(entry["cam2world"]["R"], entry["cam2world"]["t"])))
+    return out
 
 
 def _write(

@@ -16,7 +16,7 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from posekit.engines import dask_engine
 from posekit.engines.local import as_client, run_batch
@@ -24,6 +24,11 @@ from posekit.errors import InvalidInputError, OutputError, OutputExistsError
 from posekit.inputs import expand_inputs
 from posekit.pipeline import DetectorConfig, UnitResult
 from posekit.records import DETECTION_SCHEMA, ParquetWriter, RecordWriter
+
+if TYPE_CHECKING:
+    from posekit.detection import Detection
+    from posekit.layout import Layout, TagKey
+    from posekit.mapping import MapSolution
 
 __all__ = [
     "ENGINES",
@@ -33,6 +38,7 @@ __all__ = [
     "annotate_files",
     "detect_files",
     "format_for",
+    "map_files",
     "warn_stderr",
 ]
 
@@ -146,6 +152,7 @@ def _drive(
     *,
     quiet: bool,
     warn: Callable[[str], None],
+    keep: Callable[[UnitResult], None] | None = None,
 ) -> BatchSummary:
     summary = BatchSummary()
     bar = _progress(total, quiet)
@@ -159,6 +166,8 @@ def _drive(
             else:
                 summary.tags += sum(r["schema"] == DETECTION_SCHEMA for r in result.records)
                 writer.write(result.records)
+                if keep is not None:
+                    keep(result)
             if bar is not None:
                 bar.update(1)
     finally:
@@ -298,3 +307,69 @@ def annotate_files(
             raise OutputExistsError(f"{records}: already exists.")
         with _output(records, "jsonl", force=True) as writer:
             return _drive(results, total, writer, quiet=quiet, warn=warn)
+
+
+def map_files(
+    *,
+    inputs: Sequence[str | Path],
+    config: DetectorConfig,
+    out: str | Path,
+    origin: TagKey | None = None,
+    fixed: Layout | None = None,
+    workers: int | None = None,
+    every: int = 1,
+    recursive: bool = False,
+    force: bool = False,
+    quiet: bool = False,
+    warn: Callable[[str], None] = warn_stderr,
+    engine: str = "local",
+    scheduler: str | None = None,
+    ship_bytes: bool = False,
+    executor: Executor | Any | None = None,
+) -> tuple[MapSolution, BatchSummary]:
+    """``posekit map``: detect the tags of every input, map them
+    (:func:`posekit.mapping.solve_map`) and write the layout to ``out`` (YAML).
+
+    ``config`` needs a camera and the tags' sizes; ``origin`` or ``fixed`` as for
+    ``solve_map``; the engine arguments as for :func:`detect_files`. Returns the map and the
+    detection batch's summary (failed inputs are left out of the map).
+    """
+    from dataclasses import replace
+
+    import yaml
+
+    from posekit.mapping import solve_map
+
+    camera = config.camera
+    if camera is None:
+        raise InvalidInputError("Expected a calibrated camera to map with, got none.")
+    target = Path(out)
+    if target.exists() and not force:
+        raise OutputExistsError(f"{target}: already exists.")
+    options = _Engine(engine, workers, scheduler, ship_bytes, executor)
+    per_image: list[list[Detection]] = []
+    names: list[str] = []
+
+    def keep(result: UnitResult) -> None:
+        per_image.append(list(result.detections or ()))
+        names.append(result.source if result.frame is None else f"{result.source}#{result.frame}")
+
+    config = replace(config, keep_detections=True, layout=None)
+    with _batch(inputs, config, options, every, recursive) as (results, total):
+        summary = _drive(results, total, _Discard(), quiet=quiet, warn=warn, keep=keep)
+    solution = solve_map(per_image, camera, origin=origin, fixed=fixed, names=names)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_text(
+            yaml.safe_dump(solution.layout.as_dict(), sort_keys=False), encoding="utf-8"
+        )
+    except OSError as exc:
+        raise OutputError(f"{target}: cannot write the layout: {exc.strerror or exc}.") from exc
+    return solution, summary
+
+
+class _Discard:
+    """A writer of no records (``map_files`` keeps the detections instead)."""
+
+    def write(self, records: Sequence[dict[str, Any]]) -> None:
+        pass

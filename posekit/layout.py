@@ -36,12 +36,15 @@ _WPILIB = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
 @dataclass(frozen=True, eq=False)
 class LayoutTag:
-    """One tag of a layout: family, id, size (metres, ``docs/conventions.md``), ``tag2world``."""
+    """One tag of a layout: family, id, size (metres, ``docs/conventions.md``), ``tag2world``,
+    and, for a mapped tag (``posekit map``), the (6, 6) ``covariance`` of its pose: rotation
+    about world x, y, z (radians), then position along them (metres)."""
 
     family: str
     id: int
     size: float
     tag2world: Transform
+    covariance: FloatArray | None = field(default=None, compare=False, repr=False)
 
     @property
     def key(self) -> TagKey:
@@ -309,16 +312,17 @@ class Layout:
         for tag in self:
             R, t = tag.tag2world.R, tag.tag2world.t
             half = tag.size / 2.0
-            out.append(
-                {
-                    "family": tag.family,
-                    "id": tag.id,
-                    "size": tag.size,
-                    "center": t.tolist(),
-                    "nose": (t + half * R[:, 0]).tolist(),
-                    "side": (t + half * R[:, 1]).tolist(),
-                }
-            )
+            entry: dict[str, Any] = {
+                "family": tag.family,
+                "id": tag.id,
+                "size": tag.size,
+                "center": t.tolist(),
+                "nose": (t + half * R[:, 0]).tolist(),
+                "side": (t + half * R[:, 1]).tolist(),
+            }
+            if tag.covariance is not None:
+                entry["covariance"] = np.asarray(tag.covariance).tolist()
+            out.append(entry)
         return {"tags": out}
 
 
@@ -448,4 +452,15 @@ def _read_tag(entry: Any, defaults: Mapping[str, Any], where: str) -> LayoutTag:
             orientation = Orientation.from_abdfgh(_vector(entry, "abdfgh", 6, where))
     except InvalidInputError as exc:
         raise LayoutError(f"{where}: {exc}") from exc
-    return LayoutTag(family, marker, size, Transform(orientation.as_matrix(), center))
+    covariance = None
+    if "covariance" in entry:
+        try:
+            covariance = np.array(entry["covariance"], dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise LayoutError(f"{where}: expected 'covariance' as 6 rows of 6 numbers.") from exc
+        if covariance.shape != (6, 6) or not np.isfinite(covariance).all():
+            raise LayoutError(
+                f"{where}: expected 'covariance' as 6 rows of 6 numbers, got shape "
+                f"{covariance.shape}."
+            )
+    return LayoutTag(family, marker, size, Transform(orientation.as_matrix(), center), covariance)

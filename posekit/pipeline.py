@@ -58,6 +58,9 @@ class DetectorConfig:
     refine: bool = True
     options: Mapping[str, Any] = field(default_factory=dict)
     layout: Layout | None = None
+    #: Results also carry the :class:`~posekit.Detection` objects (``UnitResult.detections``),
+    #: for callers that go on computing with them (``posekit map``).
+    keep_detections: bool = False
 
     def build(self) -> Detector:
         """The detector; raises a :class:`PosekitError` for a bad configuration."""
@@ -83,6 +86,7 @@ class UnitResult:
     records: tuple[dict[str, Any], ...] = ()
     error: str | None = None
     annotated: tuple[str, bytes] | None = None
+    detections: tuple[Detection, ...] | None = None
 
     @classmethod
     def failed(cls, unit: Unit, message: str) -> UnitResult:
@@ -109,6 +113,7 @@ class Pipeline:
     ) -> None:
         self.detector = detector if detector is not None else config.build()
         self.layout = config.layout
+        self.keep_detections = config.keep_detections
         self.annotate_dir = None if annotate_dir is None else Path(annotate_dir)
         self.return_annotated = return_annotated
 
@@ -176,7 +181,8 @@ class Pipeline:
                 annotated = (unit.name, encoded.tobytes())
             else:
                 write_annotated(target, drawn)
-        return UnitResult(unit.source, unit.frame, records, annotated=annotated)
+        kept = tuple(detections) if self.keep_detections else None
+        return UnitResult(unit.source, unit.frame, records, annotated=annotated, detections=kept)
 
     def _locate(self, detections: list[Detection], camera: Camera | None) -> CameraLocation | None:
         """The camera in the layout's world, when a layout is given and one of its tags is seen."""

@@ -24,6 +24,7 @@ import threading
 import uuid
 from collections import deque
 from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -367,4 +368,4 @@ def _written(result: UnitResult, out_dir: str | None) -> UnitResult:
         write_annotated(Path(out_dir) / name, data)
     except PosekitError as exc:
         return UnitResult(result.source, result.frame, error=str(exc))
-    return UnitResult(result.source, result.frame, result.records)
+    return replace(result, annotated=None)
