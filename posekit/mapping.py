@@ -53,6 +53,9 @@ AGREEMENT_SHARE = 0.05
 HUBER_SIGMA = 3.0
 #: Levenberg-Marquardt iterations at most (it converges in 5-20).
 MAX_ITERATIONS = 100
+#: Rounds of per-tag variance components: each tag's corner covariances scaled by what its
+#: own residuals show, and the solve run again.
+VARIANCE_ROUNDS = 2
 
 
 @dataclass(frozen=True)
@@ -359,14 +362,19 @@ def _skew(v: FloatArray) -> FloatArray:
     return out
 
 
+def _huber_terms(r: FloatArray) -> FloatArray:
+    """Each whitened residual's Huber cost (its square up to :data:`HUBER_SIGMA`)."""
+    a = np.abs(r)
+    terms: FloatArray = np.where(a > HUBER_SIGMA, 2.0 * HUBER_SIGMA * a - HUBER_SIGMA**2, a * a)
+    return terms
+
+
 def _huber(r: FloatArray) -> tuple[float, FloatArray]:
     """The Huber cost of whitened residuals and the weights that make least squares of them
     take its step (iteratively reweighted)."""
     a = np.abs(r)
-    big = a > HUBER_SIGMA
-    cost = np.where(big, 2.0 * HUBER_SIGMA * a - HUBER_SIGMA**2, a * a)
-    weight = np.where(big, HUBER_SIGMA / np.maximum(a, 1e-300), 1.0)
-    return float(cost.sum()), weight
+    weight = np.where(a > HUBER_SIGMA, HUBER_SIGMA / np.maximum(a, 1e-300), 1.0)
+    return float(_huber_terms(r).sum()), weight
 
 
 class _Problem:
@@ -541,22 +549,9 @@ class _Problem:
         return tag_R, tag_t, cam_R, cam_t
 
 
-def _adjust(
-    tags: Mapping[TagKey, Transform],
-    cameras: Mapping[int, Transform],
-    sightings: Sequence[_Sighting],
-    free: Sequence[TagKey],
-    camera: Camera,
-) -> tuple[
-    dict[TagKey, Transform],
-    dict[int, Transform],
-    dict[TagKey, FloatArray],
-    dict[TagKey, float],
-    float,
-]:
-    """The bundle adjustment (Levenberg-Marquardt on the tags with the cameras eliminated,
-    Huber-weighted): tag poses (the ``free`` ones), camera poses, the tags' covariances."""
-    problem = _Problem(tags, cameras, sightings, free, camera)
+def _levenberg_marquardt(problem: _Problem) -> tuple[FloatArray, float, FloatArray]:
+    """Levenberg-Marquardt from the problem's current poses (which it moves): the whitened
+    residuals, the Huber cost and the weights at the end."""
     r = problem.residuals(problem.tag_R, problem.tag_t, problem.cam_R, problem.cam_t)
     cost, weight = _huber(r)
     damping = 1e-4
@@ -576,13 +571,46 @@ def _adjust(
             damping *= 10.0
             if damping > 1e6:
                 break
+    return r, cost, weight
+
+
+def _adjust(
+    tags: Mapping[TagKey, Transform],
+    cameras: Mapping[int, Transform],
+    sightings: Sequence[_Sighting],
+    free: Sequence[TagKey],
+    camera: Camera,
+) -> tuple[
+    dict[TagKey, Transform],
+    dict[int, Transform],
+    dict[TagKey, FloatArray],
+    dict[TagKey, float],
+    float,
+]:
+    """The bundle adjustment (Levenberg-Marquardt on the tags with the cameras eliminated,
+    Huber-weighted): tag poses (the ``free`` ones), camera poses, the tags' covariances."""
+    problem = _Problem(tags, cameras, sightings, free, camera)
+    r, cost, weight = _levenberg_marquardt(problem)
     n_obs = len(sightings)
     dof = max(8 * n_obs - 6 * (problem.n_tags + len(problem.images)), 1)
     chi2_dof = cost / dof
+    # Variance components: each tag's corners get the scale its own residuals show (the
+    # corner covariances are right on average only), then the solve runs again.
+    redundancy = dof / (8.0 * n_obs)
+    tag_of = np.array([hash(s.key) for s in sightings])
+    for _ in range(VARIANCE_ROUNDS):
+        per_obs = _huber_terms(r).sum(1)
+        factor = np.ones(n_obs)
+        for key in set(tag_of.tolist()):
+            mine = tag_of == key
+            f = per_obs[mine].sum() / (8.0 * mine.sum() * redundancy)
+            factor[mine] = np.clip(f, 1.0 / 4.0, 25.0)
+        problem.whiten = problem.whiten / np.sqrt(factor)[:, None, None]
+        r, cost, weight = _levenberg_marquardt(problem)
     _d_tag, _d_cam, S = problem.step(0.0, r, weight)
     covariance: dict[TagKey, FloatArray] = {}
     if problem.n_tags:
-        inverse = np.linalg.pinv(S) * chi2_dof
+        inverse = np.linalg.pinv(S) * max(cost / dof, 1.0 if VARIANCE_ROUNDS else 0.0)
         for i, key in enumerate(problem.free):
             block = inverse[6 * i : 6 * i + 6, 6 * i : 6 * i + 6]
             rotate = np.eye(6)
