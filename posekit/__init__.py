@@ -16,6 +16,7 @@ from posekit.errors import (
 from posekit.families import FAMILIES, Family, get_family
 from posekit.layout import Body, Layout, LayoutTag
 from posekit.locate import CameraLocation, body_orientation, locate_camera, resolve_with_layout
+from posekit.mapping import MapSolution, map_layout, solve_map
 from posekit.orientation import Orientation, angle_between, mixed_product
 from posekit.pose import PoseSolution, TagPose, estimate_pose
 from posekit.transform import Transform
@@ -36,6 +37,7 @@ __all__ = [
     "Layout",
     "LayoutError",
     "LayoutTag",
+    "MapSolution",
     "Orientation",
     "PoseSolution",
     "PosekitError",
@@ -48,6 +50,8 @@ __all__ = [
     "estimate_pose",
     "get_family",
     "locate_camera",
+    "map_layout",
     "mixed_product",
     "resolve_with_layout",
+    "solve_map",
 ]

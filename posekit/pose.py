@@ -374,11 +374,13 @@ def corner_covariance_ideal(detection: Detection, camera: Camera) -> FloatArray:
     """The (8, 8) covariance of a detection's corners in undistorted (ideal) pixels.
 
     From ``Detection.corner_covariance`` (the edge fits), carried through the undistortion's
-    local Jacobian; without one, isotropic with the pose's reprojection error as sigma (at
-    least ``UNREFINED_CORNER_SIGMA_PX``).
+    local Jacobian; without one, isotropic with the better IPPE solution's reprojection error
+    as sigma (at least ``UNREFINED_CORNER_SIGMA_PX``).
     """
     if detection.corner_covariance is None:
-        rms = detection.pose.reprojection_error if detection.pose is not None else 0.0
+        # The corners' own scatter: the better solution's error, whichever pose was chosen.
+        pose = detection.pose
+        rms = min(s.reprojection_error for s in pose.solutions) if pose is not None else 0.0
         return _isotropic_corner_covariance(rms)
     cov = np.asarray(detection.corner_covariance, dtype=np.float64)
     if not camera.has_distortion:

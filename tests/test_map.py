@@ -1,0 +1,184 @@
+"""posekit map: tag layouts from rendered room walks, against the rooms' true layouts."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+import posekit
+from data_synth.map_eval import compare_layouts, relative_errors
+from data_synth.render import render_scene
+from data_synth.room import room_specs
+from data_synth.spec import CameraSpec
+from posekit.errors import InvalidInputError, LayoutError
+from posekit.layout import Layout
+from posekit.mapping import solve_map
+
+ORIGIN = ("tag36h11", 0)
+FAMILIES = ("tag36h11", "tag25h9")
+
+
+def walk(views: int, camera: CameraSpec | None = None, seed: int = 1):
+    """A room, its camera model and each view's detections (posed with the true sizes)."""
+    room, specs = room_specs(views, seed=seed, camera=camera)
+    model = specs[0].camera_model()
+    detector = posekit.Detector(
+        FAMILIES, camera=model, tag_sizes={tag.key: tag.size for tag in room.layout}
+    )
+    return room, model, [detector.detect(render_scene(spec)[0]) for spec in specs]
+
+
+@pytest.fixture(scope="module")
+def room():
+    return walk(70)
+
+
+def test_the_map_beats_its_initialisation_against_the_truth(room) -> None:
+    """70 views of the 32-tag room: every seen tag mapped. Relative to the origin, position
+    RMS 1.3 mm and rotation 0.04 deg (the median over the wall tags as origins), about 6x
+    and 5x better than the single-tag poses chained along the graph."""
+    truth, camera, detections = room
+    solution = solve_map(detections, camera, origin=ORIGIN)
+    seen = {(d.family, d.id) for image in detections for d in image}
+    assert set(solution.layout.tags) == seen and not solution.groups
+    results = {}
+    for name, layout in (("map", solution.layout), ("initial", solution.initial)):
+        _own, per_origin = compare_layouts(layout, truth.layout)
+        results[name] = (
+            float(np.median([e.position_rms_m for e in per_origin])),
+            float(np.median([e.rotation_rms_deg for e in per_origin])),
+        )
+    (position, rotation), (p_init, r_init) = results["map"], results["initial"]
+    assert position < 0.0025 and rotation < 0.08, results
+    assert p_init / position > 3.0 and r_init / rotation > 2.5, results
+    assert 1.0 < solution.chi2_dof < 3.0
+    assert max(solution.residual_px.values()) < 0.3
+
+
+def test_flipped_single_tag_poses_are_outvoted(room) -> None:
+    """Every third sighting's pose turned to its other IPPE solution: the graph's votes and
+    the bundle adjustment (which starts from the corners, not the poses) give the same map."""
+    _truth, camera, detections = room
+    flipped = []
+    count = 0
+    for image in detections:
+        out = []
+        for det in image:
+            if det.pose is not None and det.pose.alternative is not None and count % 3 == 0:
+                det = replace(det, pose=det.pose.choose(True, "single"))
+            count += 1
+            out.append(det)
+        flipped.append(out)
+    clean = solve_map(detections, camera, origin=ORIGIN).layout
+    mixed = solve_map(flipped, camera, origin=ORIGIN).layout
+    errors = relative_errors(mixed, clean, ORIGIN)
+    assert max(errors.position_m.values()) < 1e-5 and max(errors.rotation_deg.values()) < 1e-4
+
+
+def test_disconnected_groups_are_named_not_mapped(room) -> None:
+    """Two tags seen only together, never with the origin's group: reported as one group."""
+    _truth, camera, detections = room
+    island = []
+    for image in detections[:20]:
+        pair = [d for d in image if d.family == "tag36h11" and d.id in (30, 31, 33)]
+        island.append([replace(d, id=d.id + 100) for d in pair])
+    solution = solve_map(detections + island, camera, origin=ORIGIN)
+    ghosts = {("tag36h11", i) for i in (130, 131, 133)}
+    found = [group for group in solution.groups if set(group) & ghosts]
+    assert found and set(found[0]) <= ghosts and not ghosts & set(solution.layout.tags)
+
+
+def test_a_missing_origin_is_named(room) -> None:
+    _truth, camera, detections = room
+    with pytest.raises(InvalidInputError, match="tag36h11:99"):
+        solve_map(detections, camera, origin=("tag36h11", 99))
+    with pytest.raises(InvalidInputError, match="origin tag or a fixed layout"):
+        solve_map(detections, camera)
+
+
+def test_a_partial_layout_stays_fixed_and_the_rest_joins_its_frame(room) -> None:
+    """Four true wall tags fixed: the other tags land in the room's own frame."""
+    truth, camera, detections = room
+    keys = [("tag36h11", i) for i in (0, 5, 9, 14)]
+    fixed = Layout({k: truth.layout[k] for k in keys})
+    solution = solve_map(detections, camera, fixed=fixed)
+    for key in keys:
+        assert solution.layout[key].tag2world.t.tolist() == truth.layout[key].tag2world.t.tolist()
+    error = [
+        np.linalg.norm(tag.tag2world.t - truth.layout[tag.key].tag2world.t)
+        for tag in solution.layout
+    ]
+    assert float(np.sqrt(np.mean(np.square(error)))) < 0.003
+
+
+def test_a_fisheye_walk_maps_as_well() -> None:
+    """The lens from the camera file: a fisheye room walk (fx 620) maps every seen tag. Its
+    errors are 5.5 mm against 1.4 mm for a pinhole of the same focal length, with corner
+    residuals of 0.17 px against 0.06: the fisheye path loses accuracy somewhere (the
+    closing note of the map issue says so); a lens ignored would be far worse."""
+    lens = CameraSpec(620.0, 620.0, 639.5, 359.5, dist=(-0.02, 0.004, 0.0, 0.0), model="fisheye")
+    truth, camera, detections = walk(45, lens)
+    solution = solve_map(detections, camera, origin=ORIGIN)
+    _own, per_origin = compare_layouts(solution.layout, truth.layout)
+    assert float(np.median([e.position_rms_m for e in per_origin])) < 0.008  # pinhole: 0.0014
+    assert len(solution.layout) >= 25
+
+
+def test_layout_files_carry_the_covariance(tmp_path: Path, room) -> None:
+    """The map's file reads back with each tag's covariance, and a bad one is refused."""
+    _truth, camera, detections = room
+    solution = solve_map(detections, camera, origin=ORIGIN)
+    target = tmp_path / "map.yaml"
+    target.write_text(yaml.safe_dump(solution.layout.as_dict()))
+    back = Layout.from_file(target)
+    key = ("tag36h11", 7)
+    read, written = back[key].covariance, solution.layout[key].covariance
+    assert read is not None and written is not None and np.allclose(read, written)
+    assert np.allclose(back[key].tag2world.t, solution.layout[key].tag2world.t, atol=1e-12)
+    data = yaml.safe_load(target.read_text())
+    data["tags"][1]["covariance"] = [[1.0, 2.0]]
+    target.write_text(yaml.safe_dump(data))
+    with pytest.raises(LayoutError, match="covariance"):
+        Layout.from_file(target)
+
+
+def test_posekit_map_synth_and_eval_from_the_command_line(tmp_path: Path) -> None:
+    """synth --room, map (with --report) and eval --layout, as a user runs them."""
+    room = tmp_path / "room"
+
+    def run(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-m", "posekit_cli", *args],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+
+    made = run("synth", "--room", "--views", "40", "--out", str(room), "--seed", "1")
+    assert made.returncode == 0, made.stderr
+    common = [str(room / "images"), "--camera", str(room / "camera.yaml")]
+    sizes = ["--sizes", str(room / "sizes.yaml"), "--family", "tag36h11", "--family", "tag25h9"]
+    out = tmp_path / "map.yaml"
+    mapped = run(
+        "map", *common, *sizes, "--origin", "tag36h11:0", "--out", str(out), "--report",
+        str(tmp_path / "report"), "--workers", "2",
+    )  # fmt: skip
+    assert mapped.returncode == 0, mapped.stderr
+    assert "chi-square per degree of freedom" in mapped.stdout and "tag36h11:7" in mapped.stdout
+    assert (tmp_path / "report" / "tags.csv").is_file()
+    assert (tmp_path / "report" / "map.png").stat().st_size > 10_000
+    evaluated = run("eval", str(room), "--layout", str(out))
+    assert evaluated.returncode == 0, evaluated.stderr
+    assert "relative to the map's origin tag36h11:0: position RMS" in evaluated.stdout
+    again = run("map", *common, *sizes, "--origin", "tag36h11:0", "--out", str(out))
+    assert again.returncode == 2 and "already exists" in again.stderr
+    bad = run("map", *common, *sizes, "--origin", "zero", "--out", str(tmp_path / "x.yaml"))
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1, bad.stderr
+    no_camera = run("map", str(room / "images"), "--origin", "tag36h11:0", "--out", "x.yaml")
+    assert no_camera.returncode == 2 and "calibrated camera" in no_camera.stderr
