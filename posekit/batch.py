@@ -14,14 +14,17 @@ import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Executor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
+
+import yaml
 
 from posekit.engines import dask_engine
 from posekit.engines.local import as_client, run_batch
 from posekit.errors import InvalidInputError, OutputError, OutputExistsError
 from posekit.inputs import expand_inputs
+from posekit.mapping import solve_map
 from posekit.pipeline import DetectorConfig, UnitResult
 from posekit.records import DETECTION_SCHEMA, ParquetWriter, RecordWriter
 
@@ -334,12 +337,6 @@ def map_files(
     ``solve_map``; the engine arguments as for :func:`detect_files`. Returns the map and the
     detection batch's summary (failed inputs are left out of the map).
     """
-    from dataclasses import replace
-
-    import yaml
-
-    from posekit.mapping import solve_map
-
     camera = config.camera
     if camera is None:
         raise InvalidInputError("Expected a calibrated camera to map with, got none.")

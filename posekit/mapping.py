@@ -490,7 +490,7 @@ class _Problem:
 
     def reduced(
         self, U: FloatArray, V: FloatArray, W: FloatArray, damping: float
-    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    ) -> tuple[FloatArray, FloatArray]:
         """The tag system with the cameras eliminated: S = U - W V^-1 W^T, and V^-1."""
         n_t = self.n_tags
         V_d = V + damping * np.einsum("nii->ni", V)[..., None] * np.eye(6)
@@ -510,14 +510,14 @@ class _Problem:
             for a in members:
                 for b in members:
                     S4[tags[a], :, tags[b], :] -= WV[a] @ W[b].T
-        return S4.reshape(6 * n_t, 6 * n_t), V_inv, WV
+        return S4.reshape(6 * n_t, 6 * n_t), V_inv
 
     def step(
         self, damping: float, r: FloatArray, weight: FloatArray
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """A damped Gauss-Newton step: (tag steps (n_t, 6), camera steps (n_c, 6), S)."""
         U, V, W, g_tag, g_cam = self.normal_equations(r, weight)
-        S, V_inv, _WV = self.reduced(U, V, W, damping)
+        S, V_inv = self.reduced(U, V, W, damping)
         free = self.obs_tag >= 0
         tags, cams = self.obs_tag[free], self.obs_cam[free]
         # rhs = -(g_tag - W V^-1 g_cam)
@@ -610,7 +610,9 @@ def _adjust(
     _d_tag, _d_cam, S = problem.step(0.0, r, weight)
     covariance: dict[TagKey, FloatArray] = {}
     if problem.n_tags:
-        inverse = np.linalg.pinv(S) * max(cost / dof, 1.0 if VARIANCE_ROUNDS else 0.0)
+        # After the variance components the fit's chi-square per degree of freedom is about
+        # 1; sigmas are never reported below what the corner covariances alone give.
+        inverse = np.linalg.pinv(S) * max(cost / dof, 1.0)
         for i, key in enumerate(problem.free):
             block = inverse[6 * i : 6 * i + 6, 6 * i : 6 * i + 6]
             rotate = np.eye(6)
