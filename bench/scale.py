@@ -34,6 +34,7 @@ from typing import Any
 
 import cv2
 from distributed import Client, LocalCluster
+from pipeline import rss_mb  # bench/pipeline.py, beside this script
 
 from data_synth.presets import get_preset, make_scenes
 from data_synth.render import render_scene
@@ -74,14 +75,6 @@ def cluster(workers: int) -> tuple[LocalCluster, Client]:
         silence_logs=40,
     )
     return local, Client(local)
-
-
-def rss_mb() -> float:
-    with open("/proc/self/status") as status:
-        for line in status:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    return float("nan")
 
 
 def timed_run(folder: Path, config: DetectorConfig, out: Path, **engine: Any) -> float:

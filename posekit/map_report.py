@@ -32,9 +32,11 @@ def report_rows(solution: MapSolution) -> list[dict[str, object]]:
         ``poor`` (position sigma over :data:`POOR_FACTOR` times the median).
     """
     rows: list[dict[str, object]] = []
+    sigmas: list[float] = []
     for tag in solution.layout:
         rotation, position = solution.sigma(tag.key)
         x, y, z = tag.tag2world.t
+        sigmas.append(round(1000.0 * float(position.max()), 3))
         rows.append(
             {
                 "tag": f"{tag.family}:{tag.id}",
@@ -43,17 +45,15 @@ def report_rows(solution: MapSolution) -> list[dict[str, object]]:
                 "y": round(float(y), 4),
                 "z": round(float(z), 4),
                 "sightings": solution.sightings.get(tag.key, 0),
-                "position_sigma_mm": round(1000.0 * float(position.max()), 3),
+                "position_sigma_mm": sigmas[-1],
                 "rotation_sigma_deg": round(float(rotation.max()), 4),
                 "residual_px": round(solution.residual_px.get(tag.key, float("nan")), 4),
             }
         )
-    sigmas = [
-        float(str(r["position_sigma_mm"])) for r in rows if float(str(r["position_sigma_mm"])) > 0
-    ]
-    median = float(np.median(sigmas)) if sigmas else 0.0
-    for row in rows:
-        row["poor"] = median > 0 and float(str(row["position_sigma_mm"])) > POOR_FACTOR * median
+    positive = [sigma for sigma in sigmas if sigma > 0]
+    median = float(np.median(positive)) if positive else 0.0
+    for row, sigma in zip(rows, sigmas, strict=True):
+        row["poor"] = median > 0 and sigma > POOR_FACTOR * median
     return rows
 
 

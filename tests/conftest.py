@@ -200,3 +200,18 @@ def per_image(out: Path) -> dict[str, list[tuple[int, tuple[float, ...]]]]:
         corners = tuple(np.ravel(record["corners"]).tolist())
         found.setdefault(Path(record["image"]).name, []).append((record["id"], corners))
     return found
+
+
+def rendered_with_big_image(data: Path, scenes: int, big_after: int) -> Path:
+    """``scenes`` rendered ``standard`` images in ``data/images`` and, named after image
+    ``big_after``, a 3x enlarged noisy copy of the first that takes a while to decode (a
+    worker reading it can be caught holding it open). Returns the big image's path."""
+    from data_synth.dataset import write_dataset
+
+    write_dataset(out=data, preset="standard", scenes=scenes, seed=3)
+    images = sorted((data / "images").iterdir())
+    big = cv2.resize(imread(images[0], cv2.IMREAD_GRAYSCALE), None, fx=3, fy=3)
+    noise = np.random.default_rng(0).integers(0, 12, size=tuple(big.shape), dtype=np.uint8)
+    path = data / "images" / f"{images[big_after].stem}_big.png"
+    cv2.imwrite(str(path), cv2.add(big, noise))
+    return path

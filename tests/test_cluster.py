@@ -21,15 +21,13 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
-import numpy as np
 import pytest
 
-from data_synth.dataset import write_dataset
 from posekit.batch import DetectorConfig, detect_files
 from posekit.camera import Camera
 from posekit.engines import run_batch
 from posekit.inputs import expand_inputs
-from tests.conftest import Killer, imread, per_image
+from tests.conftest import Killer, imread, per_image, rendered_with_big_image
 
 pytest.importorskip("distributed", reason="the Dask engine needs posekit[dask]")
 import distributed
@@ -46,11 +44,8 @@ DASK = Path(sys.executable).with_name("dask")
 def folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """12 rendered images, a large slow one, a corrupt one, and a 30-frame video."""
     data = tmp_path_factory.mktemp("cluster")
-    write_dataset(out=data, preset="standard", scenes=12, seed=3)
-    images = sorted((data / "images").iterdir())
-    big = cv2.resize(imread(images[0], cv2.IMREAD_GRAYSCALE), None, fx=3, fy=3)
-    noise = np.random.default_rng(0).integers(0, 12, size=tuple(big.shape), dtype=np.uint8)
-    cv2.imwrite(str(data / "images" / f"{images[5].stem}_big.png"), cv2.add(big, noise))
+    rendered_with_big_image(data, 12, 5)
+    images = sorted(p for p in (data / "images").iterdir() if not p.stem.endswith("_big"))
     (data / "images" / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\nnot really")
     video = cv2.VideoWriter(
         str(data / "clip.mp4"), cv2.VideoWriter.fourcc(*"mp4v"), 30.0, (1280, 720)

@@ -8,12 +8,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-import cv2
-import numpy as np
 import pytest
 
-from data_synth.dataset import write_dataset
-from tests.conftest import Killer, descendants, imread, per_image
+from tests.conftest import Killer, descendants, per_image, rendered_with_big_image
 
 pytestmark = pytest.mark.skipif(
     not Path("/proc/self/fd").is_dir(), reason="finds worker processes through Linux's /proc"
@@ -24,11 +21,7 @@ pytestmark = pytest.mark.skipif(
 def folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """24 rendered images, and a large one among them that takes a while to decode."""
     data = tmp_path_factory.mktemp("engines")
-    write_dataset(out=data, preset="standard", scenes=24, seed=3)
-    images = sorted((data / "images").iterdir())
-    big = cv2.resize(imread(images[0], cv2.IMREAD_GRAYSCALE), None, fx=3, fy=3)
-    noise = np.random.default_rng(0).integers(0, 12, size=tuple(big.shape), dtype=np.uint8)
-    cv2.imwrite(str(data / "images" / f"{images[9].stem}_big.png"), cv2.add(big, noise))
+    rendered_with_big_image(data, 24, 9)
     return data
 
 

@@ -42,7 +42,7 @@ from distributed import (
 )
 
 import posekit
-from posekit.engines.local import _DIED, CHUNK, check_batch, keep_freed_memory
+from posekit.engines.local import _DIED, CHUNK, _chunks, check_batch, keep_freed_memory
 from posekit.errors import EngineError, ImageError, PosekitError
 from posekit.image import read_image_bytes
 from posekit.inputs import VIDEO_SUFFIXES, FrameRange, Unit, frame_count, read_frames
@@ -142,16 +142,7 @@ def run_task(plugin: str, task: Task) -> list[UnitResult]:
     assert isinstance(worker_plugin, PosekitWorker)
     pipeline = worker_plugin.pipeline()
     units: Iterable[Unit] = task if isinstance(task, list) else read_frames(task)
-    results: list[UnitResult] = []
-    chunk: list[Unit] = []
-    for unit in units:
-        chunk.append(unit)
-        if len(chunk) == CHUNK:
-            results += pipeline.process(chunk)
-            chunk = []
-    if chunk:
-        results += pipeline.process(chunk)
-    return results
+    return [result for chunk in _chunks(units, CHUNK) for result in pipeline.process(chunk)]
 
 
 # Caller side ---------------------------------------------------------------------------------
