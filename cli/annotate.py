@@ -19,12 +19,19 @@ def add_parser(commands: Any) -> None:
         "annotate",
         help="draw detections and axes on images",
         description="Write each image with tag outlines, ids, corner 0, frame axes and a pose "
-        "label under the same relative path in --out-dir, and the records in poses.jsonl.",
+        "label under the same relative path in --out-dir (a video as a video), and the "
+        "records in poses.jsonl.",
         epilog=EXAMPLE,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_detector_arguments(parser)
     parser.add_argument("--out-dir", required=True, metavar="DIR")
+    parser.add_argument(
+        "--frames",
+        action="store_true",
+        help="write a video's annotated frames as PNGs (DIR/<video stem>/frame_NNNNNN.png) "
+        "instead of a video DIR/<video stem>.mp4 at the input's frame rate",
+    )
     parser.set_defaults(run=run)
 
 
@@ -39,6 +46,7 @@ def run(args: argparse.Namespace) -> int:
         recursive=args.recursive,
         force=args.force,
         quiet=args.quiet,
+        frames=args.frames,
         **engine_options(args),
     )
     if not args.quiet:

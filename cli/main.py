@@ -13,11 +13,12 @@ from collections.abc import Sequence
 import posekit
 from posekit.errors import OutputExistsError, PosekitError
 
-from . import annotate, demo, detect, eval, map, synth
+from . import annotate, demo, detect, eval, map, synth, track
 
 EXAMPLE = """examples:
   posekit demo
   posekit detect photos/ --camera camera.yaml --tag-size 0.16 --out poses.jsonl
+  posekit track clip.mp4 --camera camera.yaml --tag-size 0.16 --out tracked.jsonl
   posekit annotate photos/ --camera camera.yaml --tag-size 0.16 --out-dir annotated/
   posekit map walk/ --camera camera.yaml --tag-size 0.16 --origin tag36h11:0 --out layout.yaml
   posekit synth --out synth/easy --preset easy --scenes 50
@@ -33,7 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"posekit {posekit.__version__}")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for module in (detect, annotate, map, demo, synth, eval):
+    for module in (detect, track, annotate, map, demo, synth, eval):
         module.add_parser(commands)
     return parser
 

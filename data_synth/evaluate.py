@@ -81,8 +81,8 @@ def match_detections(
             rotation = float(np.degrees(angle_between(det.pose.tag2cam.R, truth.R)))
             range_err = 100.0 * abs(det.pose.distance - distance) / distance
             agreement = det.pose.pnp_agreement_deg
-            if len(det.pose.solutions) > 1:
-                other = det.pose.solutions[1].tag2cam.R
+            if det.pose.alternative is not None:  # the other side of the ambiguity
+                other = det.pose.alternative.tag2cam.R
                 flipped = bool(
                     angle_between(other, truth.R) < angle_between(det.pose.tag2cam.R, truth.R)
                 )

@@ -23,8 +23,10 @@ from data_synth.evaluate import (
     summarize,
 )
 from posekit.camera import Camera
+from posekit.detection import Detection
 from posekit.errors import PosekitError
 from posekit.image import load_image
+from posekit.track import Tracker
 
 __all__ = ["DISTANCE_BINS", "TILT_BINS", "EvalReport", "evaluate_dataset", "format_report"]
 
@@ -93,6 +95,7 @@ def evaluate_dataset(
         overall.extra["images_per_second"] = len(images) / seconds if seconds > 0 else float("nan")
         if any(entry.frame is not None for entry in truth):
             overall.extra.update(sequence_jitter(matches))
+            overall.extra.update(_tracked(truth, outputs, SEQUENCE_FPS))
         report.backends[backend] = {
             "overall": overall.as_dict(),
             "presets": {k: summarize(v, preset_fps[k]).as_dict() for k, v in per_preset.items()},
@@ -148,6 +151,51 @@ def _write_report(report: EvalReport, folder: Path) -> None:
         plt.close(fig)
 
 
+def _tracked(
+    truth: Sequence[Any], outputs: Sequence[Sequence[Detection]], fps: float
+) -> dict[str, float]:
+    """A sequence's frames through a :class:`posekit.Tracker` (frame times index / ``fps``),
+    plain and with ``smooth`` (:data:`SMOOTH_S`): their jitter, and the share of posed
+    sightings after the first :data:`WARMUP_FRAMES` frames whose pose is the flipped one
+    (``Match.flipped``), per frame and tracked."""
+    order = sorted(range(len(truth)), key=lambda i: truth[i].frame)
+    out: dict[str, float] = {}
+    for label, smooth in (("tracked", None), ("smoothed", SMOOTH_S)):
+        tracker = Tracker(smooth=smooth)
+        matches: list[Match] = []
+        late: list[Match] = []
+        single: list[Match] = []
+        for i in order:
+            tracked = tracker.update(outputs[i], truth[i].frame / fps)
+            found, _extra = match_detections(tracked, list(truth[i].tags))
+            matches.extend(found)
+            if truth[i].frame >= WARMUP_FRAMES:
+                late.extend(found)
+                single.extend(match_detections(outputs[i], list(truth[i].tags))[0])
+        jitter = sequence_jitter(matches)
+        out[f"{label}_jitter_position_mm"] = jitter["jitter_position_mm"]
+        out[f"{label}_jitter_rotation_deg"] = jitter["jitter_rotation_deg"]
+        if smooth is None:
+            out["wrong_rate"] = _wrong_rate(single)
+            out["tracked_wrong_rate"] = _wrong_rate(late)
+    return out
+
+
+#: Frames at the start of a sequence left out of the wrong-solution rates (a track needs a few
+#: sightings before its vote means more than the frame's own choice).
+WARMUP_FRAMES = 10
+#: The smoothing window ``posekit eval`` reports the smoothed jitter with (seconds).
+SMOOTH_S = 1.5
+#: The frame rate ``posekit eval`` gives a sequence's frames (frames/s).
+SEQUENCE_FPS = 30.0
+
+
+def _wrong_rate(matches: Sequence[Match]) -> float:
+    """The share of posed sightings whose pose is the flipped one."""
+    posed = [m for m in matches if m.detection is not None and m.detection.pose is not None]
+    return sum(m.flipped for m in posed) / len(posed) if posed else float("nan")
+
+
 def format_report(report: EvalReport) -> str:
     """The report as text tables, one row per group."""
     header = (
@@ -178,5 +226,15 @@ def format_report(report: EvalReport) -> str:
                 f"{data['overall']['jitter_position_mm']:.3f} mm, rotation "
                 f"{data['overall']['jitter_rotation_deg']:.4f} deg (frame-to-frame spread of "
                 "the errors; flipped frames add to it)"
+            )
+        if "tracked_wrong_rate" in data["overall"]:
+            o = data["overall"]
+            lines.append(
+                f"{backend:9s} wrong solution after frame {WARMUP_FRAMES}: per frame "
+                f"{100 * o['wrong_rate']:.2f} %, tracked {100 * o['tracked_wrong_rate']:.2f} %; "
+                f"tracked jitter {o['tracked_jitter_position_mm']:.3f} mm, "
+                f"{o['tracked_jitter_rotation_deg']:.4f} deg; with --smooth {SMOOTH_S:g}: "
+                f"{o['smoothed_jitter_position_mm']:.3f} mm, "
+                f"{o['smoothed_jitter_rotation_deg']:.4f} deg"
             )
     return "\n".join(lines)

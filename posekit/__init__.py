@@ -19,6 +19,7 @@ from posekit.locate import CameraLocation, body_orientation, locate_camera, reso
 from posekit.mapping import MapSolution, map_layout, solve_map
 from posekit.orientation import Orientation, angle_between, mixed_product
 from posekit.pose import PoseSolution, TagPose, estimate_pose
+from posekit.track import Tracker
 from posekit.transform import Transform
 
 __version__ = "0.1.0"
@@ -42,6 +43,7 @@ __all__ = [
     "PoseSolution",
     "PosekitError",
     "TagPose",
+    "Tracker",
     "Transform",
     "__version__",
     "angle_between",

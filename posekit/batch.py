@@ -20,13 +20,25 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import yaml
 
+from posekit.camera import Camera
+from posekit.draw import annotate
 from posekit.engines import dask_engine
 from posekit.engines.local import as_client, run_batch
 from posekit.errors import InvalidInputError, OutputError, OutputExistsError
-from posekit.inputs import expand_inputs
+from posekit.inputs import expand_inputs, frame_rate, is_live, read_live
 from posekit.mapping import solve_map
-from posekit.pipeline import DetectorConfig, UnitResult
-from posekit.records import DETECTION_SCHEMA, ParquetWriter, RecordWriter
+from posekit.pipeline import DetectorConfig, Pipeline, UnitResult, write_annotated
+from posekit.records import (
+    CAMERA_SCHEMA,
+    DETECTION_SCHEMA,
+    ParquetWriter,
+    RecordWriter,
+    detection_record,
+)
+from posekit.track import Tracker
+from posekit.transform import Transform
+from posekit.validation import check_positive
+from posekit.video import DEFAULT_FPS, VideoSink
 
 if TYPE_CHECKING:
     from posekit.detection import Detection
@@ -42,6 +54,7 @@ __all__ = [
     "detect_files",
     "format_for",
     "map_files",
+    "track_files",
     "warn_stderr",
 ]
 
@@ -150,13 +163,15 @@ def _progress(total: int | None, quiet: bool) -> Any:
 
 def _drive(
     results: Iterator[UnitResult],
-    total: int,
+    total: int | None,
     writer: _Writer,
     *,
     quiet: bool,
     warn: Callable[[str], None],
     keep: Callable[[UnitResult], None] | None = None,
+    rewrite: Callable[[UnitResult], Sequence[dict[str, Any]]] | None = None,
 ) -> BatchSummary:
+    """Write each result's records (or what ``rewrite`` makes of the result), count, warn."""
     summary = BatchSummary()
     bar = _progress(total, quiet)
     start = time.perf_counter()
@@ -167,8 +182,9 @@ def _drive(
                 summary.failures.append((result.source, result.error))
                 warn(f"warning: {result.error}")
             else:
-                summary.tags += sum(r["schema"] == DETECTION_SCHEMA for r in result.records)
-                writer.write(result.records)
+                records = result.records if rewrite is None else rewrite(result)
+                summary.tags += sum(r["schema"] == DETECTION_SCHEMA for r in records)
+                writer.write(records)
                 if keep is not None:
                     keep(result)
             if bar is not None:
@@ -296,20 +312,165 @@ def annotate_files(
     scheduler: str | None = None,
     ship_bytes: bool = False,
     executor: Executor | Any | None = None,
+    frames: bool = False,
 ) -> BatchSummary:
     """``posekit annotate``: annotated images under ``out_dir`` and ``out_dir/poses.jsonl``.
 
-    ``engine``, ``scheduler``, ``ship_bytes`` and ``executor`` as for :func:`detect_files`;
-    without ``ship_bytes`` Dask workers write the images into ``out_dir`` themselves.
+    A video's annotated frames are written as a video, ``out_dir/<stem>.mp4`` at the input's
+    frame rate over ``every`` (:class:`posekit.video.VideoSink`), or with ``frames`` as one
+    PNG per frame. ``engine``, ``scheduler``, ``ship_bytes`` and ``executor`` as for
+    :func:`detect_files`; without ``ship_bytes`` Dask workers write the images into ``out_dir``
+    themselves.
     """
     directory = Path(out_dir)
     records = directory / "poses.jsonl"
     options = _Engine(engine, workers, scheduler, ship_bytes, executor)
-    with _batch(inputs, config, options, every, recursive, directory) as (results, total):
+    if not frames:
+        config = replace(config, keep_images="video", keep_detections=True)
+    with (
+        _batch(inputs, config, options, every, recursive, directory) as (results, total),
+        VideoSink(directory) as videos,
+    ):
         if records.exists() and not force:
             raise OutputExistsError(f"{records}: already exists.")
+        rates = _FrameRates(every)
+
+        def keep(result: UnitResult) -> None:
+            if result.image is not None:
+                drawn = _draw(result, list(result.detections or ()), config)
+                videos.write(_frame_name(result), drawn, rates.of(result.source))
+
         with _output(records, "jsonl", force=True) as writer:
-            return _drive(results, total, writer, quiet=quiet, warn=warn)
+            return _drive(results, total, writer, quiet=quiet, warn=warn, keep=keep)
+
+
+def track_files(
+    *,
+    inputs: Sequence[str | Path],
+    config: DetectorConfig,
+    out: str | Path = "-",
+    fmt: str | None = None,
+    fps: float | None = None,
+    smooth: float | None = None,
+    max_gap_s: float = 1.0,
+    annotate_dir: str | Path | None = None,
+    frames: bool = False,
+    max_frames: int | None = None,
+    workers: int | None = None,
+    every: int = 1,
+    recursive: bool = False,
+    force: bool = False,
+    quiet: bool = False,
+    warn: Callable[[str], None] = warn_stderr,
+    engine: str = "local",
+    scheduler: str | None = None,
+    ship_bytes: bool = False,
+    executor: Executor | Any | None = None,
+) -> BatchSummary:
+    """``posekit track``: the records of ``detect``, each tag's pose resolved over time by a
+    :class:`posekit.Tracker` per input (a video, a folder of frames in name order, or a live
+    source: a camera index such as ``"0"`` or a stream URL, read through
+    ``cv2.VideoCapture``).
+
+    Frame times (``time_s``) are the video's timestamps, a live source's, or for image files
+    their index in their input over ``fps`` (default :data:`posekit.video.DEFAULT_FPS`).
+    ``smooth`` and ``max_gap_s`` go to the tracker. With ``annotate_dir``, the tracked poses
+    are drawn: videos and live sources as videos (PNG frames with ``frames``), images as PNGs.
+    ``max_frames`` stops a live source after that many frames. The engine arguments are
+    :func:`detect_files`' (results reach the tracker in frame order whichever engine runs);
+    a live source is read and searched here.
+    """
+    fmt = format_for(out, fmt)
+    rate = DEFAULT_FPS if fps is None else check_positive(fps, "fps")
+    names = [str(i) for i in inputs]
+    live = [n for n in names if is_live(n)]
+    if live and len(names) > 1:
+        raise InvalidInputError(f"Expected a live source on its own, got {', '.join(names)}.")
+    sequence: dict[str, int] = {}
+    for k, name in enumerate(names):
+        for path, _out in expand_inputs([name], recursive=recursive):
+            sequence.setdefault(path, k)
+    trackers = [Tracker(max_gap_s=max_gap_s, smooth=smooth) for _ in names]
+    counts = [0] * len(names)
+    config = replace(
+        config, keep_detections=True, keep_images="all" if annotate_dir is not None else "none"
+    )
+    rates = _FrameRates(every)
+    with contextlib.ExitStack() as stack:
+        if live:
+            pipeline = Pipeline(config)  # checks the configuration before the source opens
+            units = read_live(live[0], every=every, max_frames=max_frames)
+            results: Iterator[UnitResult] = (r for u in units for r in pipeline.process([u]))
+            total = None
+        else:
+            options = _Engine(engine, workers, scheduler, ship_bytes, executor)
+            results, total = stack.enter_context(_batch(inputs, config, options, every, recursive))
+        writer = stack.enter_context(_output(out, fmt, force))
+        videos = None if annotate_dir is None else stack.enter_context(VideoSink(annotate_dir))
+
+        def rewrite(result: UnitResult) -> list[dict[str, Any]]:
+            k = sequence.get(result.source, 0)
+            time_s = result.time_s
+            if time_s is None:
+                time_s = counts[k] / rate
+            counts[k] += 1
+            tracked = trackers[k].update(list(result.detections or ()), time_s)
+            records = [detection_record(result.source, result.frame, d, time_s) for d in tracked]
+            records += [
+                {**r, "time_s": round(time_s, 6)}
+                for r in result.records
+                if r["schema"] != DETECTION_SCHEMA
+            ]
+            if videos is not None and result.image is not None:
+                drawn = _draw(result, tracked, config)
+                name = _frame_name(result)
+                if result.frame is not None and not frames:
+                    fps_out = rates.of(result.source) if not live else None
+                    videos.write(name, drawn, fps_out)
+                else:
+                    write_annotated(videos.folder / name, drawn)
+            return records
+
+        return _drive(results, total, writer, quiet=quiet, warn=warn, rewrite=rewrite)
+
+
+class _FrameRates:
+    """Each video's frame rate over ``every`` (what its annotated video is written at)."""
+
+    def __init__(self, every: int) -> None:
+        self.every = every
+        self._rates: dict[str, float | None] = {}
+
+    def of(self, source: str) -> float | None:
+        if source not in self._rates:
+            fps = frame_rate(source)
+            self._rates[source] = None if fps is None else fps / self.every
+        return self._rates[source]
+
+
+def _frame_name(result: UnitResult) -> str:
+    """The output name of a result's image: a video frame's ``<stem>/frame_NNNNNN.png``."""
+    if result.frame is None:
+        return Path(result.source).name
+    stem = "live" if is_live(result.source) else Path(result.source).stem
+    return f"{stem}/frame_{result.frame:06d}.png"
+
+
+def _draw(result: UnitResult, detections: list[Detection], config: DetectorConfig) -> Any:
+    """A result's image annotated with ``detections`` (and the world axes of its camera
+    record, with a layout)."""
+    assert result.image is not None
+    image = result.image
+    camera = config.camera
+    if camera is None and config.hfov_deg is not None:
+        camera = Camera.from_fov(int(image.shape[1]), int(image.shape[0]), config.hfov_deg)
+    world2cam = None
+    for record in result.records:
+        if record["schema"] == CAMERA_SCHEMA:
+            c2w = record["cam2world"]
+            world2cam = Transform(c2w["R"], c2w["t"]).inv()
+    length = 0.0 if config.layout is None else 1.5 * max(t.size for t in config.layout)
+    return annotate(image, detections, camera, world2cam=world2cam, world_axis_length=length)
 
 
 def map_files(

@@ -7,6 +7,8 @@ error, so that it fails as an input of its own (named in the summary) rather tha
 from __future__ import annotations
 
 import glob
+import math
+import time
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,8 +26,12 @@ __all__ = [
     "Unit",
     "expand_inputs",
     "frame_count",
+    "frame_rate",
+    "frame_time",
+    "is_live",
     "iter_units",
     "read_frames",
+    "read_live",
 ]
 
 IMAGE_SUFFIXES = frozenset(
@@ -53,6 +59,10 @@ class Unit:
         the file (``--ship-bytes``); None where the worker reads the file itself.
     error : str or None
         Why the input cannot be processed, when that is known before any worker sees it.
+    time_s : float or None
+        A video frame's timestamp (seconds from the video's start, as OpenCV reads it), a
+        live frame's time since the source opened, or a frame folder's index over its frame
+        rate; None for an image on its own.
     """
 
     source: str
@@ -61,6 +71,7 @@ class Unit:
     image: npt.NDArray[np.uint8] | None = None
     data: bytes | None = None
     error: str | None = None
+    time_s: float | None = None
 
     def where(self) -> str:
         """The input and frame, as messages name them."""
@@ -161,7 +172,67 @@ def read_frames(frames: FrameRange) -> Iterator[Unit]:
                 break
             if index % frames.every == 0:
                 pixels = np.asarray(frame, dtype=np.uint8)
-                yield Unit(frames.source, f"{stem}/frame_{index:06d}.png", index, pixels)
+                name = f"{stem}/frame_{index:06d}.png"
+                time_s = frame_time(capture, index)
+                yield Unit(frames.source, name, index, pixels, time_s=time_s)
+            index += 1
+    finally:
+        capture.release()
+
+
+def frame_time(capture: cv2.VideoCapture, index: int) -> float | None:
+    """The timestamp (seconds) of the frame a capture has just read: OpenCV's position in
+    milliseconds, or, for a video that reports none after its first frame, the index over the
+    declared frame rate (None without one)."""
+    ms = float(capture.get(cv2.CAP_PROP_POS_MSEC))
+    if ms > 0 or index == 0:
+        return ms / 1000.0
+    fps = float(capture.get(cv2.CAP_PROP_FPS))
+    return index / fps if fps > 0 else None
+
+
+def frame_rate(source: str) -> float | None:
+    """The frame rate a video declares, or None (none declared, or not readable)."""
+    capture = cv2.VideoCapture(source)
+    try:
+        fps = float(capture.get(cv2.CAP_PROP_FPS)) if capture.isOpened() else 0.0
+    finally:
+        capture.release()
+    return fps if math.isfinite(fps) and fps > 0 else None
+
+
+def is_live(source: str) -> bool:
+    """Whether an input names a live source for ``cv2.VideoCapture``: a camera index (``0``)
+    or a stream URL (``rtsp://...``, ``http://...``)."""
+    return source.isdigit() or "://" in source
+
+
+def read_live(source: str, *, every: int = 1, max_frames: int | None = None) -> Iterator[Unit]:
+    """Frames of a live source (a camera index or a stream URL) as they arrive, until it
+    ends (or ``max_frames`` frames were read); a source that cannot be opened is one unit
+    that carries the error.
+
+    ``time_s`` is the source's own timestamp where it gives one, else the time since it was
+    opened; ``frame`` counts the frames read.
+    """
+    check_int(every, "every", 1)
+    capture = cv2.VideoCapture(int(source) if source.isdigit() else source)
+    try:
+        if not capture.isOpened():
+            yield Unit(source, source, error=f"{source}: cannot open the live source.")
+            return
+        start = time.monotonic()
+        index = 0
+        while max_frames is None or index < max_frames:
+            ok, frame = capture.read()
+            if not ok:
+                break
+            if index % every == 0:
+                stamp = float(capture.get(cv2.CAP_PROP_POS_MSEC)) / 1000.0
+                time_s = stamp if stamp > 0 or index == 0 else time.monotonic() - start
+                pixels = np.asarray(frame, dtype=np.uint8)
+                name = f"live/frame_{index:06d}.png"
+                yield Unit(source, name, index, pixels, time_s=time_s)
             index += 1
     finally:
         capture.release()

@@ -20,7 +20,7 @@ from posekit.camera import Camera
 from posekit.detect import Detector, Found
 from posekit.detection import Detection
 from posekit.draw import annotate
-from posekit.errors import PosekitError
+from posekit.errors import InvalidInputError, PosekitError
 from posekit.families import Family
 from posekit.image import decode_image, load_image
 from posekit.inputs import Unit
@@ -36,6 +36,8 @@ from posekit.records import body_record, camera_record, detection_record
 
 __all__ = ["DetectorConfig", "Pipeline", "UnitResult", "write_annotated"]
 
+#: ``DetectorConfig.keep_images``: none, video (and live) frames, or every image.
+KEEP_IMAGES = ("none", "video", "all")
 #: What a bad input raises: posekit's own errors, the OS's and OpenCV's.
 INPUT_ERRORS = (PosekitError, OSError, cv2.error)
 
@@ -61,6 +63,17 @@ class DetectorConfig:
     #: Results also carry the :class:`~posekit.Detection` objects (``UnitResult.detections``),
     #: for callers that go on computing with them (``posekit map``).
     keep_detections: bool = False
+    #: Which results carry their image's pixels (``UnitResult.image``) for the caller to draw
+    #: (``"none"``, ``"video"``: video and live frames, ``"all"``); a worker does not annotate
+    #: an image whose pixels it returns. ``posekit track`` draws after tracking, and annotated
+    #: videos are written by the caller, in frame order.
+    keep_images: str = "none"
+
+    def __post_init__(self) -> None:
+        if self.keep_images not in KEEP_IMAGES:
+            raise InvalidInputError(
+                f"Expected keep_images in {', '.join(KEEP_IMAGES)}, got {self.keep_images!r}."
+            )
 
     def build(self) -> Detector:
         """The detector; raises a :class:`PosekitError` for a bad configuration."""
@@ -87,12 +100,14 @@ class UnitResult:
     error: str | None = None
     annotated: tuple[str, bytes] | None = None
     detections: tuple[Detection, ...] | None = None
+    time_s: float | None = None
+    image: npt.NDArray[np.uint8] | None = None
 
     @classmethod
     def failed(cls, unit: Unit, message: str) -> UnitResult:
         """A failure whose message is led by the input it concerns."""
         text = message if message.startswith(unit.source) else f"{unit.where()}: {message}"
-        return cls(unit.source, unit.frame, error=text)
+        return cls(unit.source, unit.frame, error=text, time_s=unit.time_s)
 
 
 class Pipeline:
@@ -114,6 +129,7 @@ class Pipeline:
         self.detector = detector if detector is not None else config.build()
         self.layout = config.layout
         self.keep_detections = config.keep_detections
+        self.keep_images = config.keep_images
         self.annotate_dir = None if annotate_dir is None else Path(annotate_dir)
         self.return_annotated = return_annotated
 
@@ -156,16 +172,21 @@ class Pipeline:
         located = self._locate(detections, camera)
         if located is not None and self.layout is not None:
             detections, located = resolve_with_layout(detections, located, self.layout)
-        records = tuple(detection_record(unit.source, unit.frame, d) for d in detections)
+        records = tuple(
+            detection_record(unit.source, unit.frame, d, unit.time_s) for d in detections
+        )
         if located is not None:
             wpilib = self.layout is not None and self.layout.world == "wpilib"
-            records += (camera_record(unit.source, unit.frame, located, wpilib=wpilib),)
+            records += (
+                camera_record(unit.source, unit.frame, located, wpilib=wpilib, time_s=unit.time_s),
+            )
         records += tuple(
-            body_record(unit.source, unit.frame, body, orientation)
+            body_record(unit.source, unit.frame, body, orientation, unit.time_s)
             for body, orientation in self._bodies(detections, camera)
         )
         annotated = None
-        if self.annotate_dir is not None:
+        keep = self.keep_images == "all" or (self.keep_images == "video" and unit.frame is not None)
+        if self.annotate_dir is not None and not keep:
             target = self.annotate_dir / unit.name
             drawn = annotate(
                 image if image.dtype == np.uint8 else _to8(image),
@@ -182,7 +203,16 @@ class Pipeline:
             else:
                 write_annotated(target, drawn)
         kept = tuple(detections) if self.keep_detections else None
-        return UnitResult(unit.source, unit.frame, records, annotated=annotated, detections=kept)
+        pixels = (image if image.dtype == np.uint8 else _to8(image)) if keep else None
+        return UnitResult(
+            unit.source,
+            unit.frame,
+            records,
+            annotated=annotated,
+            detections=kept,
+            time_s=unit.time_s,
+            image=pixels,
+        )
 
     def _locate(self, detections: list[Detection], camera: Camera | None) -> CameraLocation | None:
         """The camera in the layout's world, when a layout is given and one of its tags is seen."""

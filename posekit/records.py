@@ -42,16 +42,24 @@ CAMERA_SCHEMA = "posekit.camera/1"
 BODY_SCHEMA = "posekit.body/1"
 
 
+def _time(time_s: float | None) -> float | None:
+    """A frame time as records hold it: seconds rounded to the microsecond, or None."""
+    return None if time_s is None else round(float(time_s), 6)
+
+
 def _round(values: Any, digits: int = 9) -> Any:
     return np.asarray(values, dtype=np.float64).round(digits).tolist()
 
 
-def detection_record(image: str, frame: int | None, det: Detection) -> dict[str, Any]:
-    """One JSON-ready record for one detection."""
+def detection_record(
+    image: str, frame: int | None, det: Detection, time_s: float | None = None
+) -> dict[str, Any]:
+    """One JSON-ready record for one detection (``time_s``: the frame's time, docs/output.md)."""
     record: dict[str, Any] = {
         "schema": DETECTION_SCHEMA,
         "image": image,
         "frame": frame,
+        "time_s": _time(time_s),
         "family": det.family,
         "id": det.id,
         "corners": _round(det.corners, 6),
@@ -138,7 +146,12 @@ def wpilib_camera_pose(cam2world: Transform) -> dict[str, Any]:
 
 
 def camera_record(
-    image: str, frame: int | None, located: CameraLocation, *, wpilib: bool = False
+    image: str,
+    frame: int | None,
+    located: CameraLocation,
+    *,
+    wpilib: bool = False,
+    time_s: float | None = None,
 ) -> dict[str, Any]:
     """One JSON-ready record of the camera's pose in a layout's world frame.
 
@@ -149,6 +162,8 @@ def camera_record(
     located : CameraLocation
     wpilib : bool
         The world is a WPILib field: add ``cam2field_wpilib`` (:func:`wpilib_camera_pose`).
+    time_s : float or None
+        The frame's time, seconds.
 
     Returns
     -------
@@ -160,6 +175,7 @@ def camera_record(
         "schema": CAMERA_SCHEMA,
         "image": image,
         "frame": frame,
+        "time_s": _time(time_s),
         "cam2world": {
             "R": _round(c2w.R, 12),
             "t": _round(c2w.t, 9),
@@ -182,7 +198,11 @@ def camera_record(
 
 
 def body_record(
-    image: str, frame: int | None, body: Body, orientation: Orientation
+    image: str,
+    frame: int | None,
+    body: Body,
+    orientation: Orientation,
+    time_s: float | None = None,
 ) -> dict[str, Any]:
     """One JSON-ready record for one layout body's orientation in the camera frame."""
     theta, phi, psi = orientation.as_angles(degrees=True)
@@ -190,6 +210,7 @@ def body_record(
         "schema": BODY_SCHEMA,
         "image": image,
         "frame": frame,
+        "time_s": _time(time_s),
         "body": body.name,
         "tags": {"origin": body.origin, "nose": body.nose, "side": body.side},
         "shape_fitted": body.points is not None,
@@ -213,7 +234,7 @@ CSV_COLUMNS = (
     + ["ambiguous", "resolved_by"]
     + [f"alt_R{i}{j}" for i in range(3) for j in range(3)]
     + ["alt_tx", "alt_ty", "alt_tz", "alt_rvec_x", "alt_rvec_y", "alt_rvec_z"]
-    + ["alt_reprojection_error_px"]
+    + ["alt_reprojection_error_px", "time_s"]
 )
 
 
@@ -224,7 +245,9 @@ def flatten_record(record: dict[str, Any]) -> dict[str, Any]:
 
 def _flat(record: dict[str, Any]) -> dict[str, Any]:
     """A detection record's CSV columns, None where there is no value."""
-    row: dict[str, Any] = {k: record.get(k) for k in ("schema", "image", "frame", "family", "id")}
+    row: dict[str, Any] = {
+        k: record.get(k) for k in ("schema", "image", "frame", "family", "id", "time_s")
+    }
     for i, (x, y) in enumerate(record["corners"]):
         row[f"c{i}x"], row[f"c{i}y"] = x, y
     row["center_x"], row["center_y"] = record["center"]

@@ -1,0 +1,177 @@
+"""``posekit track`` against per-frame choices, on rendered sequences with per-frame truth.
+
+Run: ``.venv/bin/python bench/track.py [--frames 300] [--seeds 11 12 13] [--passes 3]``
+
+1. **Wrong solutions.** ``drift`` sequences (far, near-frontal tag; data_synth/sequence.py) at
+   each seed, plus ``turn``, ``static`` and ``reenter``: the share of sightings after frame 10
+   whose pose is the flipped one, per frame and tracked (``posekit.Tracker`` at 30 frames/s),
+   and the sightings each wrote (none may be dropped). Target: on sequences whose per-frame
+   choice is wrong in >= 10 % of frames, tracked <= 0.5 %.
+2. **Smoothing.** The static tag's rotation and position jitter (the frame-to-frame spread of
+   the errors after the first smoothing window), tracked and with ``smooth=1.5``. Target: the
+   rotation jitter falls >= 3x.
+3. **Cost.** The tracker's time per frame over ``detect``'s on the same frames (target
+   <= 1.05), and ``posekit.batch.track_files`` on an MP4 of the drift frames against a bare
+   ``cv2.VideoCapture`` + apriltag-python loop over the same video, the best of ``--passes``
+   runs each, interleaved, in this process (target >= 0.85x the bare loop's frame rate).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import apriltag
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from data_synth.dataset import read_truth, write_sequence
+from data_synth.evaluate import match_detections
+from posekit.batch import DetectorConfig, track_files
+from posekit.camera import Camera
+from posekit.detect import Detector
+from posekit.image import load_image
+from posekit.track import Tracker
+
+FPS = 30.0
+WARMUP = 10
+
+
+def run_sequence(folder: Path, smooth: float | None = None) -> dict[str, float]:
+    truth = read_truth(folder)
+    camera = Camera.from_file(folder / "camera.yaml")
+    detector = Detector(["tag36h11"], camera=camera, tag_size=0.16)
+    images = [load_image(folder / entry.image) for entry in truth]
+    start = time.perf_counter()
+    outputs = [detector.detect(image) for image in images]
+    detect_s = time.perf_counter() - start
+    tracker = Tracker(smooth=smooth)
+    start = time.perf_counter()
+    tracked = [
+        tracker.update(found, entry.frame / FPS)
+        for found, entry in zip(outputs, truth, strict=True)
+    ]
+    track_s = time.perf_counter() - start
+    single_wrong = tracked_wrong = late = 0
+    errors = []
+    for entry, found, out in zip(truth, outputs, tracked, strict=True):
+        plain, _ = match_detections(found, list(entry.tags))
+        mine, _ = match_detections(out, list(entry.tags))
+        for p, m in zip(plain, mine, strict=True):
+            if m.detection is None or m.detection.pose is None:
+                continue
+            if entry.frame >= 45:  # after a full 1.5 s smoothing window
+                pose = m.detection.pose
+                turn = Rotation.from_matrix(m.truth.R.T @ pose.tag2cam.R).as_rotvec()
+                errors.append(np.concatenate([pose.tag2cam.t - m.truth.t, turn]))
+            if entry.frame >= WARMUP:
+                late += 1
+                single_wrong += p.flipped
+                tracked_wrong += m.flipped
+    spread = np.std(np.array(errors), axis=0) if errors else np.full(6, np.nan)
+    return {
+        "sightings": float(sum(len(f) for f in outputs)),
+        "written": float(sum(len(t) for t in tracked)),
+        "single": single_wrong / max(late, 1),
+        "tracked": tracked_wrong / max(late, 1),
+        "jitter_mm": 1000 * float(np.sqrt(np.mean(spread[:3] ** 2))),
+        "jitter_deg": float(np.degrees(np.sqrt(np.mean(spread[3:] ** 2)))),
+        "track_over_detect": track_s / detect_s,
+    }
+
+
+def write_video(folder: Path, path: Path) -> None:
+    truth = read_truth(folder)
+    first = cv2.imread(str(folder / truth[0].image))
+    writer = cv2.VideoWriter(
+        str(path), cv2.VideoWriter.fourcc(*"mp4v"), FPS, (first.shape[1], first.shape[0])
+    )
+    for entry in truth:
+        writer.write(cv2.imread(str(folder / entry.image)))
+    writer.release()
+
+
+def bare_loop(path: Path) -> float:
+    detector = apriltag.apriltag("tag36h11", threads=1, decimate=2.0)
+    capture = cv2.VideoCapture(str(path))
+    frames = 0
+    start = time.perf_counter()
+    while True:
+        ok, frame = capture.read()
+        if not ok:
+            break
+        detector.detect(cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY))
+        frames += 1
+    capture.release()
+    return frames / (time.perf_counter() - start)
+
+
+def posekit_loop(path: Path, camera: Camera, out: Path) -> float:
+    config = DetectorConfig(camera=camera, tag_size=0.16)
+    start = time.perf_counter()
+    summary = track_files(inputs=[path], config=config, out=out, workers=1, force=True, quiet=True)
+    return summary.images / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=300)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[11, 12, 13])
+    parser.add_argument("--passes", type=int, default=3)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        runs = [("drift", seed) for seed in args.seeds]
+        runs += [("turn", 1), ("static", 1), ("reenter", 1)]
+        print(
+            f"{'sequence':12s} {'sightings':>9s} {'written':>7s} {'per frame':>10s} "
+            f"{'tracked':>8s} {'track/detect':>12s}"
+        )
+        results = {}
+        for kind, seed in runs:
+            folder = root / f"{kind}{seed}"
+            write_sequence(out=folder, kind=kind, frames=args.frames, seed=seed)
+            r = results[(kind, seed)] = run_sequence(folder)
+            print(
+                f"{kind + ' ' + str(seed):12s} {r['sightings']:9.0f} {r['written']:7.0f} "
+                f"{100 * r['single']:9.2f}% {100 * r['tracked']:7.2f}% "
+                f"{r['track_over_detect']:12.4f}"
+            )
+        hard = [r for r in results.values() if r["single"] >= 0.10]
+        if hard:
+            pooled_single = np.mean([r["single"] for r in hard])
+            pooled = np.mean([r["tracked"] for r in hard])
+            print(
+                f"sequences with per-frame wrong >= 10 %: {len(hard)}, per frame "
+                f"{100 * pooled_single:.2f} %, tracked {100 * pooled:.2f} % (target <= 0.5 %)"
+            )
+        static = root / "static1"
+        plain = results[("static", 1)]
+        smooth = run_sequence(static, smooth=1.5)
+        print(
+            f"static jitter after 1.5 s: tracked {plain['jitter_mm']:.4f} mm "
+            f"{plain['jitter_deg']:.5f} deg; smooth 1.5 s {smooth['jitter_mm']:.4f} mm "
+            f"{smooth['jitter_deg']:.5f} deg; rotation "
+            f"{plain['jitter_deg'] / smooth['jitter_deg']:.2f}x "
+            "lower (target >= 3x)"
+        )
+        overhead = np.mean([r["track_over_detect"] for r in results.values()])
+        print(f"tracker time / detect time per frame: {overhead:.4f} (target <= 0.05)")
+        video = root / "drift.mp4"
+        write_video(root / f"drift{args.seeds[0]}", video)
+        camera = Camera.from_file(root / f"drift{args.seeds[0]}" / "camera.yaml")
+        bare, mine = [], []
+        for _ in range(args.passes):
+            bare.append(bare_loop(video))
+            mine.append(posekit_loop(video, camera, root / "tracked.jsonl"))
+        print(
+            f"video: bare VideoCapture + apriltag {max(bare):.1f} frames/s, posekit track "
+            f"{max(mine):.1f} frames/s: {max(mine) / max(bare):.3f}x (target >= 0.85)"
+        )
+
+
+if __name__ == "__main__":
+    main()
