@@ -51,7 +51,7 @@ def run_sequence(folder: Path, smooth: float | None = None) -> dict[str, float]:
     tracker = Tracker(smooth=smooth)
     start = time.perf_counter()
     tracked = [
-        tracker.update(found, entry.frame / FPS)
+        tracker.update(found, (entry.frame or 0) / FPS)
         for found, entry in zip(outputs, truth, strict=True)
     ]
     track_s = time.perf_counter() - start
@@ -63,11 +63,11 @@ def run_sequence(folder: Path, smooth: float | None = None) -> dict[str, float]:
         for p, m in zip(plain, mine, strict=True):
             if m.detection is None or m.detection.pose is None:
                 continue
-            if entry.frame >= 45:  # after a full 1.5 s smoothing window
+            if (entry.frame or 0) >= 45:  # after a full 1.5 s smoothing window
                 pose = m.detection.pose
                 turn = Rotation.from_matrix(m.truth.R.T @ pose.tag2cam.R).as_rotvec()
                 errors.append(np.concatenate([pose.tag2cam.t - m.truth.t, turn]))
-            if entry.frame >= WARMUP:
+            if (entry.frame or 0) >= WARMUP:
                 late += 1
                 single_wrong += p.flipped
                 tracked_wrong += m.flipped
@@ -85,12 +85,12 @@ def run_sequence(folder: Path, smooth: float | None = None) -> dict[str, float]:
 
 def write_video(folder: Path, path: Path) -> None:
     truth = read_truth(folder)
-    first = cv2.imread(str(folder / truth[0].image))
+    first = load_image(folder / truth[0].image)
     writer = cv2.VideoWriter(
         str(path), cv2.VideoWriter.fourcc(*"mp4v"), FPS, (first.shape[1], first.shape[0])
     )
     for entry in truth:
-        writer.write(cv2.imread(str(folder / entry.image)))
+        writer.write(load_image(folder / entry.image))
     writer.release()
 
 

@@ -37,11 +37,11 @@ def _wrong(truth: list, outputs: list, start: int = 10) -> int:
 
 def _video(folder: Path, path: Path, fps: float = FPS) -> int:
     truth = read_truth(folder)
-    first = cv2.imread(str(folder / truth[0].image))
+    first = load_image(folder / truth[0].image)
     size = (first.shape[1], first.shape[0])
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"mp4v"), fps, size)
     for entry in truth:
-        writer.write(cv2.imread(str(folder / entry.image)))
+        writer.write(load_image(folder / entry.image))
     writer.release()
     return len(truth)
 
@@ -57,13 +57,15 @@ def drift(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list, list]:
 def test_the_per_frame_choice_flips_and_the_tracker_does_not(drift) -> None:
     _folder, truth, outputs = drift
     tracker = Tracker()
-    tracked = [tracker.update(found, e.frame / FPS) for found, e in zip(outputs, truth)]
+    tracked = [
+        tracker.update(found, e.frame / FPS) for found, e in zip(outputs, truth, strict=True)
+    ]
     single, mine = _wrong(truth, outputs), _wrong(truth, tracked)
     assert single >= 10  # the far, near-frontal tag: the frame's own choice flips
     assert mine <= single / 3
     # Every sighting is kept, and each says how it was chosen.
     assert [len(t) for t in tracked] == [len(f) for f in outputs]
-    assert all(d.pose.resolved_by == "track" for t in tracked for d in t)
+    assert all(d.pose is not None and d.pose.resolved_by == "track" for t in tracked for d in t)
 
 
 def test_a_tracker_without_its_history_is_the_per_frame_choice(drift) -> None:
@@ -72,7 +74,9 @@ def test_a_tracker_without_its_history_is_the_per_frame_choice(drift) -> None:
     with pytest.raises(InvalidInputError, match="window"):
         Tracker(window=1)
     tracker = Tracker(max_gap_s=0.0)  # every sighting starts a new track
-    tracked = [tracker.update(found, e.frame / FPS) for found, e in zip(outputs, truth)]
+    tracked = [
+        tracker.update(found, e.frame / FPS) for found, e in zip(outputs, truth, strict=True)
+    ]
     assert _wrong(truth, tracked) == _wrong(truth, outputs)
 
 
@@ -82,7 +86,9 @@ def test_a_tag_that_leaves_and_comes_back_starts_a_new_track(tmp_path: Path) -> 
     seen = [bool(f) for f in outputs]
     assert seen[0] and seen[-1] and not all(seen)  # it left the view and came back
     tracker = Tracker(max_gap_s=0.2)
-    tracked = [tracker.update(found, e.frame / FPS) for found, e in zip(outputs, truth)]
+    tracked = [
+        tracker.update(found, e.frame / FPS) for found, e in zip(outputs, truth, strict=True)
+    ]
     assert _wrong(truth, tracked, start=0) == 0
     assert [len(t) for t in tracked] == [len(f) for f in outputs]
     # The track restarted: after the gap, the history holds only the sightings since.
@@ -109,6 +115,7 @@ def test_smoothing_lowers_the_jitter_of_a_static_tag(tmp_path: Path) -> None:
         for found, entry in zip(outputs, truth, strict=True):
             (det,) = tracker.update(found, entry.frame / FPS)
             if entry.frame >= 30:
+                assert det.pose is not None
                 angles.append(cv2.Rodrigues(entry.tags[0].R.T @ det.pose.tag2cam.R)[0].ravel())
         return float(np.std(np.array(angles), axis=0).max())
 
@@ -116,7 +123,7 @@ def test_smoothing_lowers_the_jitter_of_a_static_tag(tmp_path: Path) -> None:
 
 
 def test_track_writes_times_and_an_annotated_video(drift, tmp_path: Path) -> None:
-    folder, truth, _outputs = drift
+    folder, _truth, _outputs = drift
     video = tmp_path / "drift.mp4"
     frames = _video(folder, video)
     out = tmp_path / "tracked.jsonl"
