@@ -22,6 +22,7 @@ import argparse
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import apriltag
 import cv2
@@ -83,14 +84,19 @@ def run_sequence(folder: Path, smooth: float | None = None) -> dict[str, float]:
     }
 
 
+def _bgr(image: Any) -> Any:
+    """A frame as a video writer takes it: three channels."""
+    return image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+
+
 def write_video(folder: Path, path: Path) -> None:
     truth = read_truth(folder)
-    first = load_image(folder / truth[0].image)
+    first = _bgr(load_image(folder / truth[0].image))
     writer = cv2.VideoWriter(
         str(path), cv2.VideoWriter.fourcc(*"mp4v"), FPS, (first.shape[1], first.shape[0])
     )
     for entry in truth:
-        writer.write(load_image(folder / entry.image))
+        writer.write(_bgr(load_image(folder / entry.image)))
     writer.release()
 
 

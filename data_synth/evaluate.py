@@ -16,6 +16,8 @@ from posekit.detect import Detector
 from posekit.detection import Detection
 from posekit.families import get_family
 from posekit.orientation import angle_between
+from posekit.pose import TagPose
+from posekit.transform import Transform
 from posekit.validation import FloatArray
 
 __all__ = [
@@ -51,6 +53,15 @@ def _tilt_deg(truth: TagTruth) -> float:
     return float(np.degrees(np.arccos(np.clip(truth.R[:, 2] @ to_camera, -1.0, 1.0))))
 
 
+def _other_side(pose: TagPose) -> Transform | None:
+    """The pose on the other side of the ambiguity from the written one: IPPE's other solution
+    where the corners chose (as the regression thresholds were measured), else the solution
+    the layout or the track set aside (``alternative``)."""
+    if pose.resolved_by == "single":
+        return pose.solutions[1].tag2cam if len(pose.solutions) > 1 else None
+    return None if pose.alternative is None else pose.alternative.tag2cam
+
+
 def match_detections(
     detections: Sequence[Detection], truths: Sequence[TagTruth]
 ) -> tuple[list[Match], list[Detection]]:
@@ -81,8 +92,9 @@ def match_detections(
             rotation = float(np.degrees(angle_between(det.pose.tag2cam.R, truth.R)))
             range_err = 100.0 * abs(det.pose.distance - distance) / distance
             agreement = det.pose.pnp_agreement_deg
-            if det.pose.alternative is not None:  # the other side of the ambiguity
-                other = det.pose.alternative.tag2cam.R
+            other_side = _other_side(det.pose)
+            if other_side is not None:
+                other = other_side.R
                 flipped = bool(
                     angle_between(other, truth.R) < angle_between(det.pose.tag2cam.R, truth.R)
                 )

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -35,13 +36,18 @@ def _wrong(truth: list, outputs: list, start: int = 10) -> int:
     return count
 
 
+def _bgr(image: Any) -> Any:
+    """A frame as a video writer takes it: three channels."""
+    return image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+
+
 def _video(folder: Path, path: Path, fps: float = FPS) -> int:
     truth = read_truth(folder)
-    first = load_image(folder / truth[0].image)
+    first = _bgr(load_image(folder / truth[0].image))
     size = (first.shape[1], first.shape[0])
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"mp4v"), fps, size)
     for entry in truth:
-        writer.write(load_image(folder / entry.image))
+        writer.write(_bgr(load_image(folder / entry.image)))
     writer.release()
     return len(truth)
 
@@ -77,7 +83,11 @@ def test_a_tracker_without_its_history_is_the_per_frame_choice(drift) -> None:
     tracked = [
         tracker.update(found, e.frame / FPS) for found, e in zip(outputs, truth, strict=True)
     ]
-    assert _wrong(truth, tracked) == _wrong(truth, outputs)
+    for mine, theirs in zip(tracked, outputs, strict=True):
+        for a, b in zip(mine, theirs, strict=True):
+            assert a.pose is not None and b.pose is not None and b.pose.alternative is not None
+            if b.pose.alternative.reprojection_error >= b.pose.reprojection_error:
+                assert np.array_equal(a.pose.tag2cam.R, b.pose.tag2cam.R)
 
 
 def test_a_tag_that_leaves_and_comes_back_starts_a_new_track(tmp_path: Path) -> None:
