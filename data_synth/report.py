@@ -171,7 +171,8 @@ def _tracked(
             matches.extend(found)
             if truth[i].frame >= WARMUP_FRAMES:
                 late.extend(found)
-                single.extend(match_detections(outputs[i], list(truth[i].tags))[0])
+                if smooth is None:
+                    single.extend(match_detections(outputs[i], list(truth[i].tags))[0])
         jitter = sequence_jitter(matches)
         out[f"{label}_jitter_position_mm"] = jitter["jitter_position_mm"]
         out[f"{label}_jitter_rotation_deg"] = jitter["jitter_rotation_deg"]

@@ -27,7 +27,13 @@ from posekit.engines.local import as_client, run_batch
 from posekit.errors import InvalidInputError, OutputError, OutputExistsError
 from posekit.inputs import expand_inputs, frame_rate, is_live, read_live
 from posekit.mapping import solve_map
-from posekit.pipeline import DetectorConfig, Pipeline, UnitResult, write_annotated
+from posekit.pipeline import (
+    DetectorConfig,
+    Pipeline,
+    UnitResult,
+    world_axis_length,
+    write_annotated,
+)
 from posekit.records import (
     CAMERA_SCHEMA,
     DETECTION_SCHEMA,
@@ -338,7 +344,7 @@ def annotate_files(
         def keep(result: UnitResult) -> None:
             if result.image is not None:
                 drawn = _draw(result, list(result.detections or ()), config)
-                videos.write(_frame_name(result), drawn, rates.of(result.source))
+                videos.write(_name(result), drawn, rates.of(result.source))
 
         with _output(records, "jsonl", force=True) as writer:
             return _drive(results, total, writer, quiet=quiet, warn=warn, keep=keep)
@@ -423,7 +429,7 @@ def track_files(
             ]
             if videos is not None and result.image is not None:
                 drawn = _draw(result, tracked, config)
-                name = _frame_name(result)
+                name = _name(result)
                 if result.frame is not None and not frames:
                     fps_out = rates.of(result.source) if not live else None
                     videos.write(name, drawn, fps_out)
@@ -448,12 +454,9 @@ class _FrameRates:
         return self._rates[source]
 
 
-def _frame_name(result: UnitResult) -> str:
-    """The output name of a result's image: a video frame's ``<stem>/frame_NNNNNN.png``."""
-    if result.frame is None:
-        return Path(result.source).name
-    stem = "live" if is_live(result.source) else Path(result.source).stem
-    return f"{stem}/frame_{result.frame:06d}.png"
+def _name(result: UnitResult) -> str:
+    """A result's output name (a video frame's ``<stem>/frame_NNNNNN.png``)."""
+    return result.name if result.name is not None else Path(result.source).name
 
 
 def _draw(result: UnitResult, detections: list[Detection], config: DetectorConfig) -> Any:
@@ -469,7 +472,7 @@ def _draw(result: UnitResult, detections: list[Detection], config: DetectorConfi
         if record["schema"] == CAMERA_SCHEMA:
             c2w = record["cam2world"]
             world2cam = Transform(c2w["R"], c2w["t"]).inv()
-    length = 0.0 if config.layout is None else 1.5 * max(t.size for t in config.layout)
+    length = world_axis_length(config.layout)
     return annotate(image, detections, camera, world2cam=world2cam, world_axis_length=length)
 
 

@@ -34,7 +34,7 @@ from posekit.locate import (
 from posekit.orientation import Orientation
 from posekit.records import body_record, camera_record, detection_record
 
-__all__ = ["DetectorConfig", "Pipeline", "UnitResult", "write_annotated"]
+__all__ = ["DetectorConfig", "Pipeline", "UnitResult", "world_axis_length", "write_annotated"]
 
 #: ``DetectorConfig.keep_images``: none, video (and live) frames, or every image.
 KEEP_IMAGES = ("none", "video", "all")
@@ -102,6 +102,8 @@ class UnitResult:
     detections: tuple[Detection, ...] | None = None
     time_s: float | None = None
     image: npt.NDArray[np.uint8] | None = None
+    #: The unit's output name (``Unit.name``): where its annotated image goes.
+    name: str | None = None
 
     @classmethod
     def failed(cls, unit: Unit, message: str) -> UnitResult:
@@ -193,7 +195,7 @@ class Pipeline:
                 detections,
                 camera,
                 world2cam=None if located is None else located.world2cam,
-                world_axis_length=_world_axis_length(self.layout),
+                world_axis_length=world_axis_length(self.layout),
             )
             if self.return_annotated:
                 ok, encoded = cv2.imencode(target.suffix, drawn)
@@ -212,6 +214,7 @@ class Pipeline:
             detections=kept,
             time_s=unit.time_s,
             image=pixels,
+            name=unit.name,
         )
 
     def _locate(self, detections: list[Detection], camera: Camera | None) -> CameraLocation | None:
@@ -263,7 +266,8 @@ def _pixels(unit: Unit) -> npt.NDArray[Any]:
     return load_image(unit.source)
 
 
-def _world_axis_length(layout: Layout | None) -> float:
+def world_axis_length(layout: Layout | None) -> float:
+    """How long a layout's world axes are drawn: 1.5 times its largest tag (0 without one)."""
     return 0.0 if layout is None else 1.5 * max((tag.size for tag in layout), default=0.0)
 
 

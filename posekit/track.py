@@ -93,11 +93,7 @@ class _Track:
         if len(times) < 3 or np.ptp(times) <= 0:
             mean: FloatArray = weights @ votes / weights.sum()
             return mean
-        root = np.sqrt(weights)[:, None]
-        design = np.column_stack([np.ones(len(times)), times]) * root
-        coef, *_ = np.linalg.lstsq(design, votes * root, rcond=None)
-        at: FloatArray = coef[0]
-        return at
+        return _line_at_zero(times, votes, weights)
 
 
 class Tracker:
@@ -230,6 +226,16 @@ def _evidence(det: Detection) -> float:
     return float(np.clip(excess / sigma**2, -EVIDENCE_CLIP, EVIDENCE_CLIP))
 
 
+def _line_at_zero(times: FloatArray, values: FloatArray, weights: FloatArray) -> FloatArray:
+    """A weighted least-squares straight line through ``values`` (N, k) at ``times`` (N,),
+    evaluated at time 0."""
+    root = np.sqrt(weights)[:, None]
+    design = np.column_stack([np.ones(len(times)), times]) * root
+    coef, *_ = np.linalg.lstsq(design, values * root, rcond=None)
+    at: FloatArray = coef[0]
+    return at
+
+
 def _constant_velocity(poses: Sequence[tuple[float, Transform]], time_s: float) -> Transform:
     """A constant-velocity fit to timed poses evaluated at ``time_s``: rotation in the tangent
     space at the newest pose, translation in R^3; the newest pose with fewer than 3."""
@@ -239,8 +245,6 @@ def _constant_velocity(poses: Sequence[tuple[float, Transform]], time_s: float) 
         return newest
     rotvecs = Rotation.from_matrix(np.array([p.R @ newest.R.T for _t, p in poses])).as_rotvec()
     values = np.hstack([rotvecs, np.array([p.t for _t, p in poses])])
-    design = np.column_stack([np.ones(len(times)), times])
-    coef, *_ = np.linalg.lstsq(design, values, rcond=None)
-    at: FloatArray = np.array([1.0, time_s - poses[-1][0]]) @ coef
+    at = _line_at_zero(times - (time_s - poses[-1][0]), values, np.ones(len(poses)))
     R = Rotation.from_rotvec(at[:3]).as_matrix() @ newest.R
     return Transform(R, at[3:])
