@@ -4,9 +4,11 @@ Run: ``.venv/bin/python bench/track.py [--frames 300] [--seeds 11 12 13] [--pass
 
 1. **Wrong solutions.** ``drift`` sequences (far, near-frontal tag; data_synth/sequence.py) at
    each seed, plus ``turn``, ``static`` and ``reenter``: the share of sightings after frame 10
-   whose pose is the flipped one, per frame and tracked (``posekit.Tracker`` at 30 frames/s),
-   and the sightings each wrote (none may be dropped). Target: on sequences whose per-frame
-   choice is wrong in >= 10 % of frames, tracked <= 0.5 %.
+   whose pose is the flipped one, per frame, tracked at once (``Tracker.update``, as for a
+   live source) and tracked as ``posekit track`` does a recording (``lag_s=LAG_S``), at 30
+   frames/s, with the tracked flips costing over ``FLIP_COST_DEG`` of rotation error; and the
+   sightings each wrote (none may be dropped). Target: on sequences whose per-frame choice is
+   wrong in >= 10 % of frames, tracked <= 0.5 %.
 2. **Smoothing.** The static tag's rotation and position jitter (the frame-to-frame spread of
    the errors after the first smoothing window), tracked and with ``smooth=1.5``. Target: the
    rotation jitter falls >= 3x.
@@ -31,11 +33,12 @@ from scipy.spatial.transform import Rotation
 
 from data_synth.dataset import read_truth, write_sequence
 from data_synth.evaluate import match_detections
+from data_synth.report import FLIP_COST_DEG
 from posekit.batch import DetectorConfig, track_files
 from posekit.camera import Camera
 from posekit.detect import Detector
 from posekit.image import load_image
-from posekit.track import Tracker
+from posekit.track import LAG_S, Tracker, track_sequence
 
 FPS = 30.0
 WARMUP = 10
@@ -49,19 +52,20 @@ def run_sequence(folder: Path, smooth: float | None = None) -> dict[str, float]:
     start = time.perf_counter()
     outputs = [detector.detect(image) for image in images]
     detect_s = time.perf_counter() - start
-    tracker = Tracker(smooth=smooth)
     start = time.perf_counter()
-    tracked = [
-        tracker.update(found, (entry.frame or 0) / FPS)
-        for found, entry in zip(outputs, truth, strict=True)
-    ]
+    times = [(entry.frame or 0) / FPS for entry in truth]
+    frames = list(zip(times, outputs, strict=True))
+    tracked = track_sequence(frames, lag_s=LAG_S, smooth=smooth)
     track_s = time.perf_counter() - start
-    single_wrong = tracked_wrong = late = 0
+    causal = Tracker(smooth=smooth)
+    at_once = [causal.update(found, time_s) for time_s, found in frames]
+    single_wrong = tracked_wrong = causal_wrong = costly = late = 0
     errors = []
-    for entry, found, out in zip(truth, outputs, tracked, strict=True):
+    for entry, found, out, now in zip(truth, outputs, tracked, at_once, strict=True):
         plain, _ = match_detections(found, list(entry.tags))
         mine, _ = match_detections(out, list(entry.tags))
-        for p, m in zip(plain, mine, strict=True):
+        live, _ = match_detections(now, list(entry.tags))
+        for p, m, c in zip(plain, mine, live, strict=True):
             if m.detection is None or m.detection.pose is None:
                 continue
             if (entry.frame or 0) >= 45:  # after a full 1.5 s smoothing window
@@ -72,12 +76,16 @@ def run_sequence(folder: Path, smooth: float | None = None) -> dict[str, float]:
                 late += 1
                 single_wrong += p.flipped
                 tracked_wrong += m.flipped
+                causal_wrong += c.flipped
+                costly += m.flipped and m.flip_cost_deg > FLIP_COST_DEG
     spread = np.std(np.array(errors), axis=0) if errors else np.full(6, np.nan)
     return {
         "sightings": float(sum(len(f) for f in outputs)),
         "written": float(sum(len(t) for t in tracked)),
         "single": single_wrong / max(late, 1),
         "tracked": tracked_wrong / max(late, 1),
+        "costly": costly / max(late, 1),
+        "at_once": causal_wrong / max(late, 1),
         "jitter_mm": 1000 * float(np.sqrt(np.mean(spread[:3] ** 2))),
         "jitter_deg": float(np.degrees(np.sqrt(np.mean(spread[3:] ** 2)))),
         "track_over_detect": track_s / detect_s,
@@ -134,7 +142,7 @@ def main() -> None:
         runs += [("turn", 1), ("static", 1), ("reenter", 1)]
         print(
             f"{'sequence':12s} {'sightings':>9s} {'written':>7s} {'per frame':>10s} "
-            f"{'tracked':>8s} {'track/detect':>12s}"
+            f"{'at once':>8s} {'tracked':>8s} {'costly':>7s} {'track/detect':>12s}"
         )
         results = {}
         for kind, seed in runs:
@@ -143,16 +151,21 @@ def main() -> None:
             r = results[(kind, seed)] = run_sequence(folder)
             print(
                 f"{kind + ' ' + str(seed):12s} {r['sightings']:9.0f} {r['written']:7.0f} "
-                f"{100 * r['single']:9.2f}% {100 * r['tracked']:7.2f}% "
+                f"{100 * r['single']:9.2f}% {100 * r['at_once']:7.2f}% "
+                f"{100 * r['tracked']:7.2f}% {100 * r['costly']:6.2f}% "
                 f"{r['track_over_detect']:12.4f}"
             )
         hard = [r for r in results.values() if r["single"] >= 0.10]
         if hard:
             pooled_single = np.mean([r["single"] for r in hard])
             pooled = np.mean([r["tracked"] for r in hard])
+            pooled_now = np.mean([r["at_once"] for r in hard])
+            pooled_costly = np.mean([r["costly"] for r in hard])
             print(
                 f"sequences with per-frame wrong >= 10 %: {len(hard)}, per frame "
-                f"{100 * pooled_single:.2f} %, tracked {100 * pooled:.2f} % (target <= 0.5 %)"
+                f"{100 * pooled_single:.2f} %, tracked at once (lag 0) {100 * pooled_now:.2f} %, "
+                f"tracked (lag {LAG_S:g} s) {100 * pooled:.2f} % (target <= 0.5 %), of which "
+                f"costing over {FLIP_COST_DEG:g} deg {100 * pooled_costly:.2f} %"
             )
         static = root / "static1"
         plain = results[("static", 1)]

@@ -8,6 +8,7 @@ from typing import Any
 
 from posekit.batch import FORMATS, format_for, track_files
 from posekit.errors import UsageError
+from posekit.track import LAG_S
 from posekit.video import DEFAULT_FPS
 
 from .common import add_detector_arguments, detector_config, engine_options
@@ -62,6 +63,14 @@ def add_parser(commands: Any) -> None:
         help="a tag unseen for longer starts a new track (default 1)",
     )
     parser.add_argument(
+        "--lag",
+        type=float,
+        metavar="SECONDS",
+        help=f"hold each frame until SECONDS of later frames have voted on its tags' "
+        f"solutions (default {LAG_S:g} for videos and folders, 0 for live sources: "
+        "later sightings halve the wrong choices on far, near-frontal tags)",
+    )
+    parser.add_argument(
         "--annotate",
         metavar="DIR",
         help="draw the tracked poses: videos and live sources as DIR/<name>.mp4, images as PNGs",
@@ -85,6 +94,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--smooth: expected seconds > 0, got {args.smooth:g}.")
     if not args.max_gap >= 0:
         raise UsageError(f"--max-gap: expected seconds >= 0, got {args.max_gap:g}.")
+    if args.lag is not None and not args.lag >= 0:
+        raise UsageError(f"--lag: expected seconds >= 0, got {args.lag:g}.")
     if args.max_frames is not None and args.max_frames < 1:
         raise UsageError(f"--max-frames: expected an integer >= 1, got {args.max_frames}.")
     if args.frames and args.annotate is None:
@@ -97,6 +108,7 @@ def run(args: argparse.Namespace) -> int:
         fps=args.fps,
         smooth=args.smooth,
         max_gap_s=args.max_gap,
+        lag_s=args.lag,
         annotate_dir=args.annotate,
         frames=args.frames,
         max_frames=args.max_frames,

@@ -43,9 +43,17 @@ class Match:
     rotation_error_deg: float = float("nan")
     range_error_pct: float = float("nan")
     flipped: bool = False  # the pose is the other IPPE solution's side of the ambiguity
+    #: The rotation error of the solution on the other side, degrees (nan without one).
+    other_rotation_error_deg: float = float("nan")
     pnp_agreement_deg: float = float("nan")
     distance: float = float("nan")
     tilt_deg: float = float("nan")
+
+    @property
+    def flip_cost_deg(self) -> float:
+        """How much larger the written pose's rotation error is than the other solution's
+        (degrees; positive where ``flipped``)."""
+        return self.rotation_error_deg - self.other_rotation_error_deg
 
 
 def _tilt_deg(truth: TagTruth) -> float:
@@ -86,7 +94,7 @@ def match_detections(
             matches.append(Match(truth, None, distance=distance, tilt_deg=tilt))
             continue
         errors = np.linalg.norm(det.corners - truth.corners, axis=1)
-        rotation = range_err = agreement = float("nan")
+        rotation = range_err = agreement = other_error = float("nan")
         flipped = False
         if det.pose is not None:
             rotation = float(np.degrees(angle_between(det.pose.tag2cam.R, truth.R)))
@@ -94,10 +102,8 @@ def match_detections(
             agreement = det.pose.pnp_agreement_deg
             other_side = _other_side(det.pose)
             if other_side is not None:
-                other = other_side.R
-                flipped = bool(
-                    angle_between(other, truth.R) < angle_between(det.pose.tag2cam.R, truth.R)
-                )
+                other_error = float(np.degrees(angle_between(other_side.R, truth.R)))
+                flipped = other_error < rotation
         matches.append(
             Match(
                 truth,
@@ -107,6 +113,7 @@ def match_detections(
                 rotation_error_deg=rotation,
                 range_error_pct=range_err,
                 flipped=flipped,
+                other_rotation_error_deg=other_error,
                 pnp_agreement_deg=agreement,
                 distance=distance,
                 tilt_deg=tilt,

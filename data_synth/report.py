@@ -26,7 +26,7 @@ from posekit.camera import Camera
 from posekit.detection import Detection
 from posekit.errors import PosekitError
 from posekit.image import load_image
-from posekit.track import Tracker
+from posekit.track import LAG_S, track_sequence
 
 __all__ = ["DISTANCE_BINS", "TILT_BINS", "EvalReport", "evaluate_dataset", "format_report"]
 
@@ -154,19 +154,21 @@ def _write_report(report: EvalReport, folder: Path) -> None:
 def _tracked(
     truth: Sequence[Any], outputs: Sequence[Sequence[Detection]], fps: float
 ) -> dict[str, float]:
-    """A sequence's frames through a :class:`posekit.Tracker` (frame times index / ``fps``),
+    """A sequence's frames through a :class:`posekit.Tracker` (frame times index / ``fps``,
+    later frames voting for :data:`posekit.track.LAG_S` as in ``posekit track``),
     plain and with ``smooth`` (:data:`SMOOTH_S`): their jitter, and the share of posed
     sightings after the first :data:`WARMUP_FRAMES` frames whose pose is the flipped one
     (``Match.flipped``), per frame and tracked."""
     order = sorted(range(len(truth)), key=lambda i: truth[i].frame)
     out: dict[str, float] = {}
     for label, smooth in (("tracked", None), ("smoothed", SMOOTH_S)):
-        tracker = Tracker(smooth=smooth)
+        resolved = track_sequence(
+            ((truth[i].frame / fps, outputs[i]) for i in order), lag_s=LAG_S, smooth=smooth
+        )
         matches: list[Match] = []
         late: list[Match] = []
         single: list[Match] = []
-        for i in order:
-            tracked = tracker.update(outputs[i], truth[i].frame / fps)
+        for i, tracked in zip(order, resolved, strict=True):
             found, _extra = match_detections(tracked, list(truth[i].tags))
             matches.extend(found)
             if truth[i].frame >= WARMUP_FRAMES:
@@ -179,6 +181,7 @@ def _tracked(
         if smooth is None:
             out["wrong_rate"] = _wrong_rate(single)
             out["tracked_wrong_rate"] = _wrong_rate(late)
+            out["tracked_costly_wrong_rate"] = _wrong_rate(late, FLIP_COST_DEG)
     return out
 
 
@@ -191,10 +194,19 @@ SMOOTH_S = 1.5
 SEQUENCE_FPS = 30.0
 
 
-def _wrong_rate(matches: Sequence[Match]) -> float:
-    """The share of posed sightings whose pose is the flipped one."""
+#: A flipped pose "costs" the amount by which its rotation error exceeds the other solution's;
+#: the rates are also given for flips costing more than this (degrees). Where a far tag is
+#: nearly frontal, its two solutions can sit either side of the truth, equally far from it:
+#: such a near tie is a flip by the count but not the mirror error the count is for.
+FLIP_COST_DEG = 1.0
+
+
+def _wrong_rate(matches: Sequence[Match], cost_deg: float = 0.0) -> float:
+    """The share of posed sightings whose pose is the flipped one (by more than
+    ``cost_deg`` of rotation error)."""
     posed = [m for m in matches if m.detection is not None and m.detection.pose is not None]
-    return sum(m.flipped for m in posed) / len(posed) if posed else float("nan")
+    wrong = [m for m in posed if m.flipped and m.flip_cost_deg > cost_deg]
+    return len(wrong) / len(posed) if posed else float("nan")
 
 
 def format_report(report: EvalReport) -> str:
@@ -232,7 +244,9 @@ def format_report(report: EvalReport) -> str:
             o = data["overall"]
             lines.append(
                 f"{backend:9s} wrong solution after frame {WARMUP_FRAMES}: per frame "
-                f"{100 * o['wrong_rate']:.2f} %, tracked {100 * o['tracked_wrong_rate']:.2f} %; "
+                f"{100 * o['wrong_rate']:.2f} %, tracked {100 * o['tracked_wrong_rate']:.2f} % "
+                f"({100 * o['tracked_costly_wrong_rate']:.2f} % costing over {FLIP_COST_DEG:g} "
+                "deg); "
                 f"tracked jitter {o['tracked_jitter_position_mm']:.3f} mm, "
                 f"{o['tracked_jitter_rotation_deg']:.4f} deg; with --smooth {SMOOTH_S:g}: "
                 f"{o['smoothed_jitter_position_mm']:.3f} mm, "

@@ -26,7 +26,9 @@ from posekit.engines import dask_engine
 from posekit.engines.local import as_client, run_batch
 from posekit.errors import InvalidInputError, OutputError, OutputExistsError
 from posekit.inputs import expand_inputs, frame_rate, is_live, read_live
+from posekit.locate import locate_from_pose
 from posekit.mapping import solve_map
+from posekit.orientation import angle_between
 from posekit.pipeline import (
     DetectorConfig,
     Pipeline,
@@ -39,11 +41,12 @@ from posekit.records import (
     DETECTION_SCHEMA,
     ParquetWriter,
     RecordWriter,
+    camera_record,
     detection_record,
 )
-from posekit.track import Tracker
+from posekit.track import LAG_S, Resolved, Tracker
 from posekit.transform import Transform
-from posekit.validation import check_positive
+from posekit.validation import check_number, check_positive
 from posekit.video import DEFAULT_FPS, VideoSink
 
 if TYPE_CHECKING:
@@ -176,8 +179,10 @@ def _drive(
     warn: Callable[[str], None],
     keep: Callable[[UnitResult], None] | None = None,
     rewrite: Callable[[UnitResult], Sequence[dict[str, Any]]] | None = None,
+    finish: Callable[[], Sequence[dict[str, Any]]] | None = None,
 ) -> BatchSummary:
-    """Write each result's records (or what ``rewrite`` makes of the result), count, warn."""
+    """Write each result's records (or what ``rewrite`` makes of the result, and at the end
+    what ``finish`` gives), count, warn."""
     summary = BatchSummary()
     bar = _progress(total, quiet)
     start = time.perf_counter()
@@ -195,6 +200,10 @@ def _drive(
                     keep(result)
             if bar is not None:
                 bar.update(1)
+        if finish is not None:
+            records = finish()
+            summary.tags += sum(r["schema"] == DETECTION_SCHEMA for r in records)
+            writer.write(records)
     finally:
         if bar is not None:
             bar.close()
@@ -359,6 +368,7 @@ def track_files(
     fps: float | None = None,
     smooth: float | None = None,
     max_gap_s: float = 1.0,
+    lag_s: float | None = None,
     annotate_dir: str | Path | None = None,
     frames: bool = False,
     max_frames: int | None = None,
@@ -380,8 +390,10 @@ def track_files(
 
     Frame times (``time_s``) are the video's timestamps, a live source's, or for image files
     their index in their input over ``fps`` (default :data:`posekit.video.DEFAULT_FPS`).
-    ``smooth`` and ``max_gap_s`` go to the tracker. With ``annotate_dir``, the tracked poses
-    are drawn: videos and live sources as videos (PNG frames with ``frames``), images as PNGs.
+    ``smooth``, ``max_gap_s`` and ``lag_s`` go to the tracker; ``lag_s`` defaults to
+    :data:`posekit.track.LAG_S` for recorded inputs and 0 for a live source. With
+    ``annotate_dir``, the tracked poses are drawn: videos and live sources as videos (PNG
+    frames with ``frames``), images as PNGs.
     ``max_frames`` stops a live source after that many frames. The engine arguments are
     :func:`detect_files`' (results reach the tracker in frame order whichever engine runs);
     a live source is read and searched here.
@@ -396,7 +408,8 @@ def track_files(
     for k, name in enumerate(names):
         for path, _out in expand_inputs([name], recursive=recursive):
             sequence.setdefault(path, k)
-    trackers = [Tracker(max_gap_s=max_gap_s, smooth=smooth) for _ in names]
+    lag = (0.0 if live else LAG_S) if lag_s is None else check_number(lag_s, "lag_s", low=0.0)
+    trackers = [Tracker(max_gap_s=max_gap_s, lag_s=lag, smooth=smooth) for _ in names]
     counts = [0] * len(names)
     config = replace(
         config, keep_detections=True, keep_images="all" if annotate_dir is not None else "none"
@@ -414,21 +427,17 @@ def track_files(
         writer = stack.enter_context(_output(out, fmt, force))
         videos = None if annotate_dir is None else stack.enter_context(VideoSink(annotate_dir))
 
-        def rewrite(result: UnitResult) -> list[dict[str, Any]]:
-            k = sequence.get(result.source, 0)
-            time_s = result.time_s
-            if time_s is None:
-                time_s = counts[k] / rate
-            counts[k] += 1
-            tracked = trackers[k].update(list(result.detections or ()), time_s)
+        def emit(frame: Resolved) -> list[dict[str, Any]]:
+            result: UnitResult = frame.item
+            tracked, time_s = frame.detections, frame.time_s
             records = [detection_record(result.source, result.frame, d, time_s) for d in tracked]
-            records += [
-                {**r, "time_s": round(time_s, 6)}
-                for r in result.records
-                if r["schema"] != DETECTION_SCHEMA
-            ]
+            for record in result.records:
+                if record["schema"] == CAMERA_SCHEMA:
+                    record = _camera_from_track(record, tracked, config, result)
+                if record["schema"] != DETECTION_SCHEMA:
+                    records.append({**record, "time_s": round(time_s, 6)})
             if videos is not None and result.image is not None:
-                drawn = _draw(result, tracked, config)
+                drawn = _draw(result, tracked, config, records)
                 name = _name(result)
                 if result.frame is not None and not frames:
                     fps_out = rates.of(result.source) if not live else None
@@ -437,7 +446,53 @@ def track_files(
                     write_annotated(videos.folder / name, drawn)
             return records
 
-        return _drive(results, total, writer, quiet=quiet, warn=warn, rewrite=rewrite)
+        current = [0]
+
+        def rewrite(result: UnitResult) -> list[dict[str, Any]]:
+            k = sequence.get(result.source, 0)
+            records = []
+            if k != current[0]:  # a new input: the previous one's held frames first
+                records += [r for f in trackers[current[0]].flush() for r in emit(f)]
+                current[0] = k
+            time_s = result.time_s
+            if time_s is None:
+                time_s = counts[k] / rate
+            counts[k] += 1
+            ready = trackers[k].push(list(result.detections or ()), time_s, result)
+            return records + [r for f in ready for r in emit(f)]
+
+        def finish() -> list[dict[str, Any]]:
+            return [r for t in trackers for f in t.flush() for r in emit(f)]
+
+        return _drive(
+            results, total, writer, quiet=quiet, warn=warn, rewrite=rewrite, finish=finish
+        )
+
+
+def _camera_from_track(
+    record: dict[str, Any], tracked: list[Detection], config: DetectorConfig, result: UnitResult
+) -> dict[str, Any]:
+    """A camera record solved from one layout tag alone, re-solved from the tag's tracked
+    solution where the track chose the other one (``locate_from_pose``); else as it is."""
+    if len(record["tags_used"]) != 1 or config.layout is None:
+        return record
+    family, _, number = record["tags_used"][0].rpartition(":")
+    key = (family, int(number))
+    mine = [d for d in tracked if (d.family, d.id) == key and d.pose]
+    camera = _camera_of(config, result)
+    if len(mine) != 1 or camera is None:
+        return record
+    pose = mine[0].pose
+    assert pose is not None
+    c2w = record["cam2world"]
+    implied = (Transform(c2w["R"], c2w["t"]).inv() * config.layout[key].tag2world).R
+    if pose.alternative is None or angle_between(implied, pose.tag2cam.R) <= angle_between(
+        implied, pose.alternative.tag2cam.R
+    ):
+        return record  # the camera has the tracked solution already
+    located = locate_from_pose(mine[0], camera, config.layout)
+    wpilib = config.layout.world == "wpilib"
+    return camera_record(result.source, result.frame, located, wpilib=wpilib)
 
 
 class _FrameRates:
@@ -459,21 +514,34 @@ def _name(result: UnitResult) -> str:
     return result.name if result.name is not None else Path(result.source).name
 
 
-def _draw(result: UnitResult, detections: list[Detection], config: DetectorConfig) -> Any:
+def _draw(
+    result: UnitResult,
+    detections: list[Detection],
+    config: DetectorConfig,
+    records: Sequence[dict[str, Any]] | None = None,
+) -> Any:
     """A result's image annotated with ``detections`` (and the world axes of its camera
-    record, with a layout)."""
+    record, with a layout: of ``records`` where given, else the result's own)."""
     assert result.image is not None
-    image = result.image
-    camera = config.camera
-    if camera is None and config.hfov_deg is not None:
-        camera = Camera.from_fov(int(image.shape[1]), int(image.shape[0]), config.hfov_deg)
     world2cam = None
-    for record in result.records:
+    for record in result.records if records is None else records:
         if record["schema"] == CAMERA_SCHEMA:
             c2w = record["cam2world"]
             world2cam = Transform(c2w["R"], c2w["t"]).inv()
     length = world_axis_length(config.layout)
-    return annotate(image, detections, camera, world2cam=world2cam, world_axis_length=length)
+    camera = _camera_of(config, result)
+    return annotate(result.image, detections, camera, world2cam=world2cam, world_axis_length=length)
+
+
+def _camera_of(config: DetectorConfig, result: UnitResult) -> Camera | None:
+    """The camera a result was posed with: its own, the configuration's, or one from the
+    field of view and the kept image's size."""
+    if result.camera is not None or config.camera is not None:
+        return result.camera if result.camera is not None else config.camera
+    if config.hfov_deg is not None and result.image is not None:
+        height, width = result.image.shape[:2]
+        return Camera.from_fov(int(width), int(height), config.hfov_deg)
+    return None
 
 
 def map_files(

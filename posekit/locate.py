@@ -32,7 +32,13 @@ from posekit.pose import (
 from posekit.transform import Transform
 from posekit.validation import FloatArray
 
-__all__ = ["CameraLocation", "body_orientation", "locate_camera", "resolve_with_layout"]
+__all__ = [
+    "CameraLocation",
+    "body_orientation",
+    "locate_camera",
+    "locate_from_pose",
+    "resolve_with_layout",
+]
 
 #: A tag agrees with a pose when its corners reproject within this RMS (pixels).
 INLIER_RMS_PX = 2.0
@@ -196,6 +202,35 @@ def locate_camera(
     )
 
 
+def locate_from_pose(detection: Detection, camera: Camera, layout: Layout) -> CameraLocation:
+    """``cam2world`` from one layout tag's written pose (``detection.pose.tag2cam``): the
+    camera a track's choice of the tag's solution implies, where the camera was solved from
+    that tag alone and :func:`locate_camera` could only take the corners' choice. The pose
+    is used as it is (not refined again: started from the worse solution, a refinement often
+    slides into the other).
+
+    Raises
+    ------
+    InvalidInputError
+        If the detection has no pose or is not a tag of the layout.
+    """
+    key = (detection.family, detection.id)
+    obs = _observations([detection], camera, layout)
+    if detection.pose is None or not obs:
+        raise InvalidInputError(
+            f"Expected a posed detection of a tag in the layout {layout.source}, got "
+            f"{key[0]}:{key[1]}{'' if detection.pose is not None else ' without a pose'}."
+        )
+    best = detection.pose.tag2cam * layout[key].tag2world.inv()
+    return CameraLocation(
+        world2cam=best,
+        covariance=_covariance(best, camera, obs),
+        residuals_px={k: _rms(best, camera, w, x) for k, x, w, _d in obs},
+        used=(key,),
+        dropped=(),
+    )
+
+
 def _stack(
     chosen: Sequence[tuple[TagKey, FloatArray, FloatArray, Detection]],
 ) -> tuple[FloatArray, FloatArray]:
@@ -275,6 +310,9 @@ def resolve_with_layout(
     the camera solved from all the layout's tags can. A tag whose nearer solution is still
     more than ``LAYOUT_AGREEMENT_DEG`` from the prediction is not consistent with the camera:
     its pose is left as the corners chose it and it is listed in ``dropped``.
+    A camera solved from one tag alone took that tag's own choice, so it resolves nothing:
+    the tag keeps ``resolved_by="single"`` (a track may still resolve it, and
+    :func:`locate_from_pose` gives the camera its choice implies).
 
     Parameters
     ----------
@@ -294,10 +332,11 @@ def resolve_with_layout(
     """
     out: list[Detection] = []
     inconsistent: list[TagKey] = []
+    alone = len(location.used) == 1
     for det in detections:
         key = (det.family, det.id)
         pose = det.pose
-        if pose is None or key not in layout or key in location.dropped:
+        if pose is None or key not in layout or key in location.dropped or alone:
             out.append(det)
             continue
         predicted = (location.world2cam * layout[key].tag2world).R

@@ -104,6 +104,8 @@ class UnitResult:
     image: npt.NDArray[np.uint8] | None = None
     #: The unit's output name (``Unit.name``): where its annotated image goes.
     name: str | None = None
+    #: The camera the image was posed with (kept with the detections).
+    camera: Camera | None = None
 
     @classmethod
     def failed(cls, unit: Unit, message: str) -> UnitResult:
@@ -215,6 +217,7 @@ class Pipeline:
             time_s=unit.time_s,
             image=pixels,
             name=unit.name,
+            camera=camera if self.keep_detections else None,
         )
 
     def _locate(self, detections: list[Detection], camera: Camera | None) -> CameraLocation | None:

@@ -30,8 +30,9 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, replace
+from typing import Any, NamedTuple
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -43,7 +44,16 @@ from posekit.pose import _corner_sigma, _orientation_of
 from posekit.transform import Transform
 from posekit.validation import FloatArray, check_int, check_number
 
-__all__ = ["EVIDENCE_CLIP", "EVIDENCE_FLOOR", "WINDOW", "Tracker", "tilt"]
+__all__ = [
+    "EVIDENCE_CLIP",
+    "EVIDENCE_FLOOR",
+    "LAG_S",
+    "WINDOW",
+    "Resolved",
+    "Tracker",
+    "tilt",
+    "track_sequence",
+]
 
 #: One sighting's evidence (chi-square units) is clipped to this: a frame can tell the two
 #: solutions apart, but not outvote its neighbours on its own.
@@ -53,6 +63,13 @@ EVIDENCE_FLOOR = 1e-3
 #: Sightings per tag in the line fit. Measured on rendered drift sequences (far, near-frontal
 #: tags at 30 frames/s): 20 sightings leave 3.5 % of frames wrong, 40 leave 2.3 %, 80 leave 2.5 %.
 WINDOW = 40
+#: How long ``posekit track`` holds a recorded frame for later sightings to vote (seconds).
+#: Measured on 13 rendered drift sequences (far, near-frontal tags, 300 frames at 30 frames/s;
+#: wrong after frame 10, of which costing over 1 deg of rotation error): at once (lag 0)
+#: 3.3 % (1.9 %); lag 0.5 s 2.0 % (0.42 %); lag 1.5 s, with the parabola, 1.8 % (0.34 %).
+LAG_S = 1.5
+#: Votes needed on each side of a frame for the fit to be a parabola rather than a line.
+BRACKET = 5
 
 
 def tilt(tag2cam: Transform) -> FloatArray:
@@ -67,50 +84,98 @@ def tilt(tag2cam: Transform) -> FloatArray:
 
 @dataclass
 class _Track:
-    """A tag's recent sightings: time, the tilt its better solution votes for, the vote's
-    weight; and the written poses (time, tag2cam) for ``smooth``."""
+    """A tag's sightings: for each, its time, the tilt its better solution votes for and the
+    vote's weight (numbered from ``first``, the oldest kept); and the written poses (time,
+    tag2cam) for ``smooth``."""
 
-    times: deque[float]
-    votes: deque[FloatArray]
-    weights: deque[float]
+    times: list[float] = field(default_factory=list)
+    votes: list[FloatArray] = field(default_factory=list)
+    weights: list[float] = field(default_factory=list)
+    first: int = 0
     written: deque[tuple[float, Transform]] = field(default_factory=deque)
 
-    @classmethod
-    def empty(cls, window: int) -> _Track:
-        return cls(deque(maxlen=window), deque(maxlen=window), deque(maxlen=window))
-
-    def add(self, time_s: float, vote: FloatArray, weight: float) -> None:
+    def add(self, time_s: float, vote: FloatArray, weight: float) -> int:
+        """Add a vote; return its number."""
         self.times.append(time_s)
         self.votes.append(vote)
         self.weights.append(weight)
+        return self.first + len(self.times) - 1
 
-    def tilt_at(self, time_s: float) -> FloatArray:
-        """The tilt the votes give at ``time_s``: a weighted straight-line fit in time (the
-        weighted mean with fewer than 3 sightings, or all at one time)."""
-        times = np.array(self.times) - time_s
-        votes = np.array(self.votes)
-        weights = np.array(self.weights)
+    def tilt_at(self, number: int, window: int, lag_s: float) -> FloatArray:
+        """The tilt the votes give at vote ``number``'s time: a weighted straight-line fit in
+        time to the ``window`` votes up to it and to the later ones within ``lag_s`` (the
+        weighted mean with fewer than 3 votes, or all at one time)."""
+        at = number - self.first
+        time_s = self.times[at]
+        stop = at + 1
+        while stop < len(self.times) and self.times[stop] <= time_s + lag_s + 1e-9:
+            stop += 1
+        begin = max(0, at + 1 - window)
+        times = np.array(self.times[begin:stop]) - time_s
+        votes = np.array(self.votes[begin:stop])
+        weights = np.array(self.weights[begin:stop])
         if len(times) < 3 or np.ptp(times) <= 0:
             mean: FloatArray = weights @ votes / weights.sum()
             return mean
-        return _line_at_zero(times, votes, weights)
+        # Bracketed by later votes, a parabola follows a tilt that turns; a line extrapolates
+        # more safely past the newest vote.
+        later = stop - at - 1
+        degree = 2 if later >= BRACKET and at - begin >= BRACKET else 1
+        return _line_at_zero(times, votes, weights, degree)
+
+    def forget_before(self, number: int) -> None:
+        """Drop the votes numbered below ``number``."""
+        drop = max(0, min(number - self.first, len(self.times)))
+        del self.times[:drop], self.votes[:drop], self.weights[:drop]
+        self.first += drop
+
+
+class Resolved(NamedTuple):
+    """A frame the tracker has resolved: its time, its detections (in the order given) and the
+    item pushed with it."""
+
+    time_s: float
+    detections: list[Detection]
+    item: Any
+
+
+@dataclass
+class _Pending:
+    """A frame waiting for later sightings: per detection, its track and vote number (None
+    where the tracker leaves the detection as it is)."""
+
+    time_s: float
+    detections: list[Detection]
+    item: Any
+    votes: list[tuple[_Track, int] | None]
 
 
 class Tracker:
     """Resolve every tag's pose ambiguity over a sequence of frames.
 
-    Feed it each frame's detections in time order (``update``); it returns them with each
-    pose's ``tag2cam`` chosen between the two IPPE solutions by the tag's recent sightings,
-    and ``resolved_by`` set to ``"track"``. A pose already resolved by a layout keeps its
+    Feed it each frame's detections in time order; it returns them with each pose's
+    ``tag2cam`` chosen between the two IPPE solutions by the tag's sightings, and
+    ``resolved_by`` set to ``"track"``. A pose already resolved by a layout keeps its
     solution (and votes for it with the most weight a sighting has). Detections without a
     pose, and an id seen twice in one frame, pass through unchanged.
+
+    Two ways to feed it:
+
+    - ``update(detections, time_s)`` resolves the frame at once, from the sightings up to it
+      (a live source that cannot wait);
+    - ``push(detections, time_s, item)`` holds the frame until ``lag_s`` seconds of later
+      frames have voted too, and returns the frames that are ready (with the ``item`` given
+      with each, such as the image); ``flush()`` returns the rest at the end. Later sightings
+      halve the wrong choices on far, near-frontal tags (docs/conventions.md, "Tracking").
 
     Parameters
     ----------
     max_gap_s : float
         A tag unseen for longer than this (seconds) starts a new track.
     window : int
-        Sightings per tag in the line fit (at least 3).
+        Sightings per tag up to the frame in the line fit (at least 3).
+    lag_s : float
+        How long ``push`` holds a frame for later sightings (seconds; 0 resolves at once).
     smooth : float, optional
         Write a constant-velocity fit to the written poses over this many seconds (rotation
         in the tangent space at the newest pose, translation in R^3) instead of the frame's
@@ -122,24 +187,39 @@ class Tracker:
     >>> tracker = Tracker()
     >>> tracker.update([], time_s=0.0)
     []
+    >>> tracker = Tracker(lag_s=0.5)
+    >>> tracker.push([], time_s=0.0, item="frame 0")
+    []
+    >>> [r.item for r in tracker.push([], time_s=0.5, item="frame 1")]
+    ['frame 0']
+    >>> [r.item for r in tracker.flush()]
+    ['frame 1']
     """
 
     def __init__(
-        self, *, max_gap_s: float = 1.0, window: int = WINDOW, smooth: float | None = None
+        self,
+        *,
+        max_gap_s: float = 1.0,
+        window: int = WINDOW,
+        lag_s: float = 0.0,
+        smooth: float | None = None,
     ) -> None:
         self.max_gap_s = check_number(max_gap_s, "max_gap_s", low=0.0)
         self.window = check_int(window, "window", 3)
+        self.lag_s = check_number(lag_s, "lag_s", low=0.0)
         self.smooth = None if smooth is None else check_number(smooth, "smooth", low=0.0)
         self._tracks: dict[tuple[str, int], _Track] = {}
+        self._pending: deque[_Pending] = deque()
         self._last_time = -math.inf
 
     def reset(self) -> None:
-        """Forget every track (a new sequence)."""
+        """Forget every track and every held frame (a new sequence)."""
         self._tracks.clear()
+        self._pending.clear()
         self._last_time = -math.inf
 
     def update(self, detections: Sequence[Detection], time_s: float) -> list[Detection]:
-        """One frame's detections, with each tracked pose resolved.
+        """One frame's detections, resolved at once from the sightings up to this frame.
 
         Parameters
         ----------
@@ -158,6 +238,51 @@ class Tracker:
         InvalidInputError
             If ``time_s`` is not a finite number or goes back in time.
         """
+        self._add(detections, time_s, None)
+        resolved = [self._release(self._pending.popleft()) for _ in range(len(self._pending))]
+        return resolved[-1].detections
+
+    def push(
+        self, detections: Sequence[Detection], time_s: float, item: Any = None
+    ) -> list[Resolved]:
+        """Add a frame; return the frames now ``lag_s`` or more older than it, resolved.
+
+        Parameters
+        ----------
+        detections : sequence of Detection
+            Everything found in one frame.
+        time_s : float
+            The frame's time in seconds; not earlier than the previous frame's.
+        item : object, optional
+            Anything to come back with the frame (its image, its source).
+
+        Returns
+        -------
+        list of Resolved
+            The frames released, oldest first (none while the newest is within ``lag_s``).
+
+        Raises
+        ------
+        InvalidInputError
+            If ``time_s`` is not a finite number or goes back in time.
+        """
+        self._add(detections, time_s, item)
+        ready = []
+        while self._pending and self._pending[0].time_s <= time_s - self.lag_s + 1e-9:
+            ready.append(self._release(self._pending.popleft()))
+        return ready
+
+    def flush(self) -> list[Resolved]:
+        """The frames still held, resolved from the sightings there are (the end of input).
+
+        Returns
+        -------
+        list of Resolved
+            Oldest first.
+        """
+        return [self._release(self._pending.popleft()) for _ in range(len(self._pending))]
+
+    def _add(self, detections: Sequence[Detection], time_s: float, item: Any) -> None:
         time_s = check_number(time_s, "time_s")
         if time_s < self._last_time:
             raise InvalidInputError(
@@ -165,33 +290,44 @@ class Tracker:
             )
         self._last_time = time_s
         keys = [(d.family, d.id) for d in detections]
-        out = []
+        votes: list[tuple[_Track, int] | None] = []
         for det, key in zip(detections, keys, strict=True):
-            if det.pose is None or keys.count(key) > 1:
-                out.append(det)
+            pose = det.pose
+            if pose is None or keys.count(key) > 1:
+                votes.append(None)
                 continue
-            out.append(self._resolve(det, key, time_s))
-        return out
-
-    def _resolve(self, det: Detection, key: tuple[str, int], time_s: float) -> Detection:
-        pose = det.pose
-        assert pose is not None
-        track = self._tracks.get(key)
-        if track is None or time_s - track.times[-1] > self.max_gap_s:
-            track = self._tracks[key] = _Track.empty(self.window)
-        take_alternative = False
-        by_layout = pose.resolved_by == "layout"
-        if pose.alternative is not None:
-            tilts = (tilt(pose.tag2cam), tilt(pose.alternative.tag2cam))
-            if by_layout:  # the camera solved from several tags: the strongest vote
-                track.add(time_s, tilts[0], EVIDENCE_CLIP)
+            track = self._tracks.get(key)
+            if track is None or time_s - track.times[-1] > self.max_gap_s:
+                track = self._tracks[key] = _Track()
+            if pose.alternative is None or pose.resolved_by == "layout":
+                # one solution, or the camera solved from several tags: the strongest vote
+                number = track.add(time_s, tilt(pose.tag2cam), EVIDENCE_CLIP)
             else:
                 evidence = _evidence(det)
-                track.add(time_s, tilts[evidence < 0], max(abs(evidence), EVIDENCE_FLOOR))
-                expected = track.tilt_at(time_s)
-                take_alternative = bool(
-                    np.linalg.norm(tilts[1] - expected) < np.linalg.norm(tilts[0] - expected)
-                )
+                better = pose.alternative.tag2cam if evidence < 0 else pose.tag2cam
+                number = track.add(time_s, tilt(better), max(abs(evidence), EVIDENCE_FLOOR))
+            votes.append((track, number))
+        self._pending.append(_Pending(time_s, list(detections), item, votes))
+
+    def _release(self, frame: _Pending) -> Resolved:
+        out = []
+        for det, vote in zip(frame.detections, frame.votes, strict=True):
+            out.append(det if vote is None else self._resolve(det, *vote))
+        return Resolved(frame.time_s, out, frame.item)
+
+    def _resolve(self, det: Detection, track: _Track, number: int) -> Detection:
+        pose = det.pose
+        assert pose is not None
+        time_s = track.times[number - track.first]
+        take_alternative = False
+        by_layout = pose.resolved_by == "layout"
+        if pose.alternative is not None and not by_layout:
+            expected = track.tilt_at(number, self.window, self.lag_s)
+            take_alternative = bool(
+                np.linalg.norm(tilt(pose.alternative.tag2cam) - expected)
+                < np.linalg.norm(tilt(pose.tag2cam) - expected)
+            )
+        track.forget_before(number + 2 - self.window)
         resolved = pose.choose(take_alternative, "layout" if by_layout else "track")
         if self.smooth is not None and self.smooth > 0:
             written = track.written
@@ -206,6 +342,32 @@ class Tracker:
                 resolved, tag2cam=fitted, orientation=orientation, pnp_agreement_deg=agreement
             )
         return replace(det, pose=resolved)
+
+
+def track_sequence(
+    frames: Iterable[tuple[float, Sequence[Detection]]], **options: Any
+) -> list[list[Detection]]:
+    """Every frame of a recorded sequence resolved by one :class:`Tracker`, later sightings
+    voting as its ``lag_s`` allows.
+
+    Parameters
+    ----------
+    frames : iterable of (float, sequence of Detection)
+        Each frame's time (seconds) and detections, in time order.
+    **options
+        The tracker's parameters (``lag_s``, ``window``, ``max_gap_s``, ``smooth``).
+
+    Returns
+    -------
+    list of list of Detection
+        Per frame, in the order given.
+    """
+    tracker = Tracker(**options)
+    out: list[list[Detection]] = []
+    for time_s, detections in frames:
+        out.extend(r.detections for r in tracker.push(detections, time_s))
+    out.extend(r.detections for r in tracker.flush())
+    return out
 
 
 #: A written rotation this far (radians) from the previous one is the other side of the
@@ -226,11 +388,13 @@ def _evidence(det: Detection) -> float:
     return float(np.clip(excess / sigma**2, -EVIDENCE_CLIP, EVIDENCE_CLIP))
 
 
-def _line_at_zero(times: FloatArray, values: FloatArray, weights: FloatArray) -> FloatArray:
-    """A weighted least-squares straight line through ``values`` (N, k) at ``times`` (N,),
-    evaluated at time 0."""
+def _line_at_zero(
+    times: FloatArray, values: FloatArray, weights: FloatArray, degree: int = 1
+) -> FloatArray:
+    """A weighted least-squares polynomial in time (a straight line by default) through
+    ``values`` (N, k) at ``times`` (N,), evaluated at time 0."""
     root = np.sqrt(weights)[:, None]
-    design = np.column_stack([np.ones(len(times)), times]) * root
+    design = np.column_stack([times**k for k in range(degree + 1)]) * root
     coef, *_ = np.linalg.lstsq(design, values * root, rcond=None)
     at: FloatArray = coef[0]
     return at

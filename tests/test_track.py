@@ -10,13 +10,17 @@ import cv2
 import numpy as np
 import pytest
 
+import posekit
 from data_synth.dataset import read_truth, write_sequence
 from data_synth.evaluate import match_detections
 from posekit import Camera, Detector, Tracker
 from posekit.errors import InvalidInputError
 from posekit.image import load_image
 from posekit.inputs import read_live
+from posekit.orientation import angle_between
+from posekit.track import LAG_S, track_sequence
 from posekit_cli.main import main
+from tests.conftest import pose_of
 
 FPS = 30.0
 
@@ -88,6 +92,84 @@ def test_a_tracker_without_its_history_is_the_per_frame_choice(drift) -> None:
             assert a.pose is not None and b.pose is not None and b.pose.alternative is not None
             if b.pose.alternative.reprojection_error >= b.pose.reprojection_error:
                 assert np.array_equal(a.pose.tag2cam.R, b.pose.tag2cam.R)
+
+
+def _costly(truth: list, outputs: list, cost_deg: float, start: int = 10) -> int:
+    """Flipped poses whose rotation error exceeds the other solution's by over ``cost_deg``."""
+    count = 0
+    for entry, found in zip(truth, outputs, strict=True):
+        if entry.frame >= start:
+            found_matches = match_detections(found, list(entry.tags))[0]
+            count += sum(m.flipped and m.flip_cost_deg > cost_deg for m in found_matches)
+    return count
+
+
+def _rotations(frames: list) -> list:
+    return [[pose_of(d).tag2cam.R.tolist() for d in frame] for frame in frames]
+
+
+def test_a_held_frame_is_resolved_with_later_sightings(drift) -> None:
+    _folder, truth, outputs = drift
+    tracker = Tracker(lag_s=LAG_S)
+    released = []
+    for k, (found, entry) in enumerate(zip(outputs, truth, strict=True)):
+        ready = tracker.push(found, entry.frame / FPS, item=k)
+        # A frame comes out once LAG_S of later frames are in, not before.
+        assert all(r.time_s <= entry.frame / FPS - LAG_S + 1e-9 for r in ready)
+        released += ready
+    released += tracker.flush()
+    assert [r.item for r in released] == list(range(len(truth)))  # each once, in order
+    tracked = [r.detections for r in released]
+    again = track_sequence(
+        [(e.frame / FPS, f) for f, e in zip(outputs, truth, strict=True)], lag_s=LAG_S
+    )
+    assert _rotations(again) == _rotations(tracked)
+    # The frame's own choice makes mirror errors of several degrees; held for later
+    # sightings, what is left wrong costs under 2 deg (two solutions either side of the
+    # truth, nearly as far from it).
+    assert _costly(truth, outputs, 2.0) >= 10
+    assert _costly(truth, tracked, 2.0) == 0
+    assert _wrong(truth, tracked) <= _wrong(truth, outputs) / 3
+    # Without a lag, push gives each frame back at once, as update does.
+    now, later = Tracker(), Tracker(lag_s=0.0)
+    for found, entry in zip(outputs[:30], truth[:30], strict=True):
+        (frame,) = later.push(found, entry.frame / FPS)
+        assert _rotations([frame.detections]) == _rotations([now.update(found, entry.frame / FPS)])
+
+
+def test_a_camera_solved_from_one_layout_tag_follows_the_track(drift, tmp_path: Path) -> None:
+    # One layout tag: the camera solved from it alone takes the tag's own (often flipped)
+    # choice, so the tag stays resolved_by "single" and the track resolves it; the camera
+    # record is then solved again from the tracked solution.
+    folder, truth, outputs = drift
+    layout = tmp_path / "one.yaml"
+    layout.write_text(
+        "family: tag36h11\nsize: 0.16\ntags:\n"
+        "  - {id: 7, center: [0, 0, 0], quat_xyzw: [0, 0, 0, 1]}\n"
+    )
+    camera, one = Camera.from_file(folder / "camera.yaml"), posekit.Layout.from_file(layout)
+    location = posekit.locate_camera(outputs[15], camera, one)
+    alone, _location = posekit.resolve_with_layout(outputs[15], location, one)
+    assert [pose_of(d).resolved_by for d in alone] == ["single"]
+    out = tmp_path / "tracked.jsonl"
+    args = ["track", str(folder / "images"), "--camera", str(folder / "camera.yaml")]
+    assert main([*args, "--layout", str(layout), "--out", str(out), "--quiet"]) == 0
+    records = [json.loads(line) for line in out.read_text().splitlines()]
+    tags = [r for r in records if r["schema"] == "posekit.detection/1"]
+    cameras = [r for r in records if r["schema"] == "posekit.camera/1"]
+    assert len(tags) == len(cameras) == len(truth)
+    assert {r["pose"]["resolved_by"] for r in tags} == {"track"}
+    off_single = off_tracked = 0
+    for entry, tag, cam, found in zip(truth, tags, cameras, outputs, strict=True):
+        cam2world = np.array(cam["cam2world"]["R"])
+        tag2cam = np.array(tag["pose"]["tag2cam"]["R"])
+        # The camera is the tracked tag pose's, whichever solution the track took.
+        assert np.degrees(angle_between(cam2world, tag2cam.T)) < 0.5
+        true_cam2world = entry.tags[0].R.T
+        single = pose_of(found[0]).tag2cam.R.T
+        off_tracked += int(np.degrees(angle_between(cam2world, true_cam2world)) > 5.0)
+        off_single += int(np.degrees(angle_between(single, true_cam2world)) > 5.0)
+    assert off_single >= 10 and off_tracked == 0
 
 
 def test_a_tag_that_leaves_and_comes_back_starts_a_new_track(tmp_path: Path) -> None:
