@@ -15,12 +15,14 @@ Run: ``.venv/bin/python bench/track.py [--frames 300] [--seeds 11 12 13] [--pass
 3. **Cost.** The tracker's time per frame over ``detect``'s on the same frames (target
    <= 1.05), and ``posekit.batch.track_files`` on an MP4 of the drift frames against a bare
    ``cv2.VideoCapture`` + apriltag-python loop over the same video, the best of ``--passes``
-   runs each, interleaved, in this process (target >= 0.85x the bare loop's frame rate).
+   runs each, interleaved, in this process (target >= 0.85x the bare loop's frame rate), with
+   one worker and with one per core (``posekit track``'s default).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -123,10 +125,12 @@ def bare_loop(path: Path) -> float:
     return frames / (time.perf_counter() - start)
 
 
-def posekit_loop(path: Path, camera: Camera, out: Path) -> float:
+def posekit_loop(path: Path, camera: Camera, out: Path, workers: int) -> float:
     config = DetectorConfig(camera=camera, tag_size=0.16)
     start = time.perf_counter()
-    summary = track_files(inputs=[path], config=config, out=out, workers=1, force=True, quiet=True)
+    summary = track_files(
+        inputs=[path], config=config, out=out, workers=workers, force=True, quiet=True
+    )
     return summary.images / (time.perf_counter() - start)
 
 
@@ -182,14 +186,19 @@ def main() -> None:
         video = root / "drift.mp4"
         write_video(root / f"drift{args.seeds[0]}", video)
         camera = Camera.from_file(root / f"drift{args.seeds[0]}" / "camera.yaml")
-        bare, mine = [], []
+        cores = os.cpu_count() or 1
+        bare: list[float] = []
+        mine: dict[int, list[float]] = {1: [], cores: []}
         for _ in range(args.passes):
             bare.append(bare_loop(video))
-            mine.append(posekit_loop(video, camera, root / "tracked.jsonl"))
-        print(
-            f"video: bare VideoCapture + apriltag {max(bare):.1f} frames/s, posekit track "
-            f"{max(mine):.1f} frames/s: {max(mine) / max(bare):.3f}x (target >= 0.85)"
-        )
+            for workers, rates in mine.items():
+                rates.append(posekit_loop(video, camera, root / "tracked.jsonl", workers))
+        print(f"video: bare VideoCapture + apriltag (one thread) {max(bare):.1f} frames/s")
+        for workers, rates in mine.items():
+            print(
+                f"  posekit track --workers {workers}: {max(rates):.1f} frames/s, "
+                f"{max(rates) / max(bare):.3f}x (target >= 0.85)"
+            )
 
 
 if __name__ == "__main__":

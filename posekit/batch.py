@@ -404,13 +404,14 @@ def track_files(
     live = [n for n in names if is_live(n)]
     if live and len(names) > 1:
         raise InvalidInputError(f"Expected a live source on its own, got {', '.join(names)}.")
-    sequence: dict[str, int] = {}
+    sequence: dict[str, int] = {}  # each path's input
+    position: dict[str, int] = {}  # an image file's place in its input: its time over fps
     for k, name in enumerate(names):
-        for path, _out in expand_inputs([name], recursive=recursive):
-            sequence.setdefault(path, k)
+        found = dict.fromkeys(p for p, _out in expand_inputs([name], recursive=recursive))
+        for index, path in enumerate(p for p in found if p not in sequence):
+            sequence[path], position[path] = k, index
     lag = (0.0 if live else LAG_S) if lag_s is None else check_number(lag_s, "lag_s", low=0.0)
     trackers = [Tracker(max_gap_s=max_gap_s, lag_s=lag, smooth=smooth) for _ in names]
-    counts = [0] * len(names)
     config = replace(
         config, keep_detections=True, keep_images="all" if annotate_dir is not None else "none"
     )
@@ -455,9 +456,8 @@ def track_files(
                 records += [r for f in trackers[current[0]].flush() for r in emit(f)]
                 current[0] = k
             time_s = result.time_s
-            if time_s is None:
-                time_s = counts[k] / rate
-            counts[k] += 1
+            if time_s is None:  # an image file: a failed one before it still took its time
+                time_s = position.get(result.source, 0) / rate
             ready = trackers[k].push(list(result.detections or ()), time_s, result)
             return records + [r for f in ready for r in emit(f)]
 

@@ -13,10 +13,13 @@
    (:func:`~posekit.locate.locate_camera`). Tags that no chain reaches form groups of their
    own. Each group is reported by name and left unmapped.
 3. **One bundle adjustment.** Every corner of every image, over every tag pose and camera pose
-   at once. ``scipy.optimize.least_squares`` with a sparse Jacobian (``jac_sparsity``) and a
-   Huber loss, each corner weighted by its covariance (``Detection.corner_covariance``), in
+   at once: Levenberg-Marquardt with analytic Jacobians, the cameras eliminated from the
+   normal equations (a Schur complement, so a step solves for the tags alone), and a Huber
+   loss, each corner weighted by its covariance (``Detection.corner_covariance``), in
    undistorted pixels, so that pinhole and fisheye lenses are alike. The origin tag (or the
-   partial layout's tags) stays fixed and fixes the frame.
+   partial layout's tags) stays fixed and fixes the frame. (``scipy.optimize.least_squares``
+   with ``jac_sparsity`` was tried first: on 80 views it stopped at its 200-evaluation limit,
+   unconverged at chi-square per degree of freedom 27; this converges in 0.3 s at 1.56.)
 
 Each tag's covariance comes from the solve: the Gauss-Newton inverse with the cameras
 eliminated (a Schur complement). It is scaled by the fit's chi-square per degree of freedom,

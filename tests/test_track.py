@@ -267,6 +267,22 @@ def test_annotate_writes_a_video_as_a_video_unless_asked_for_frames(drift, tmp_p
     ]
 
 
+def test_a_bad_frame_in_a_folder_keeps_the_others_times(drift, tmp_path: Path) -> None:
+    folder, _truth, _outputs = drift
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    names = sorted(p.name for p in (folder / "images").iterdir())[:6]
+    for name in names:
+        (frames / name).write_bytes((folder / "images" / name).read_bytes())
+    (frames / names[2]).write_bytes(b"not a png")
+    out = tmp_path / "t.jsonl"
+    args = ["track", str(frames), "--camera", str(folder / "camera.yaml"), "--fps", "10"]
+    assert main([*args, "--out", str(out), "--quiet"]) == 1  # one input failed
+    records = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [Path(r["image"]).name for r in records] == names[:2] + names[3:]
+    assert [r["time_s"] for r in records] == pytest.approx([0.0, 0.1, 0.3, 0.4, 0.5])
+
+
 def test_track_mistakes_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["track", "0", "1", "--fov", "70", "--tag-size", "0.1"]) == 2
     assert "live source on its own" in capsys.readouterr().err
