@@ -1,6 +1,6 @@
 """``posekit map`` on rendered rooms against their truth, and against its own initialisation.
 
-Run: ``.venv/bin/python bench/map.py [--views 500] [--coverage-renders 4] [--coverage-views 200]
+Run: ``.venv/bin/python bench/map.py [--views 500] [--coverage-renders 16] [--coverage-views 200]
 [--locate-views 120] [--workers 2]``
 
 1. **Accuracy and time.** A room of 32 tags (data_synth/room.py; 0.16 m wall tags at 1-4 m,
@@ -12,7 +12,9 @@ Run: ``.venv/bin/python bench/map.py [--views 500] [--coverage-renders 4] [--cov
    initialisation, 500 views in <= 60 s on 2 cores.
 2. **Honest sigmas.** ``--coverage-renders`` noise renders of one ``--coverage-views`` walk,
    each mapped. The share of tag position errors (relative to the map's origin) within
-   2 sigma per axis, pooled. Target 0.90-0.99.
+   2 sigma per axis, pooled. Target 0.90-0.99. Errors relative to the origin share its own
+   orientation error, so one render's coverage is nearly one draw; hence 16 renders, and the
+   range per render and after a best rigid fit are printed too.
 3. **Locating with the map.** A second walk through the same room: each view's camera located
    with the mapped layout (after a best rigid fit of the mapped tag centres to the true ones)
    and with the true layout. Camera position errors compared. Target: mapped <= 1.5x true.
@@ -103,7 +105,7 @@ def accuracy(views: int, workers: int, scratch: Path) -> Layout:
 
 
 def coverage(renders: int, views: int, workers: int, scratch: Path) -> None:
-    inside, total, chi2 = 0.0, 0, []
+    inside, total, chi2, each, rigid = 0.0, 0, [], [], []
     for k in range(renders):
         folder = scratch / f"noise{k}"
         write_room(out=folder, views=views, seed=1, noise_seed=100 + k)
@@ -114,12 +116,29 @@ def coverage(renders: int, views: int, workers: int, scratch: Path) -> None:
         count = 3 * len(own.position_m)
         inside += own.coverage * count
         total += count
+        each.append(own.coverage)
+        rigid.append(_rigid_coverage(solution.layout, truth))  # type: ignore[attr-defined]
         chi2.append(solution.chi2_dof)  # type: ignore[attr-defined]
     print(
         f"per-axis 2-sigma coverage of tag positions, {renders} noise renders of {views} views: "
-        f"{inside / total:.3f} over {total} axes (target 0.90-0.99); chi-square per degree of "
+        f"{inside / total:.3f} over {total} axes (target 0.90-0.99); per render "
+        f"{min(each):.3f}-{max(each):.3f}; after a best rigid fit of the centres (the origin's "
+        f"own error taken out) {min(rigid):.3f}-{max(rigid):.3f}; chi-square per degree of "
         f"freedom {np.min(chi2):.2f}-{np.max(chi2):.2f}"
     )
+
+
+def _rigid_coverage(mapped: Layout, truth: Layout) -> float:
+    """The 2-sigma coverage of the centres relative to the map's origin after the best rigid
+    fit of the mapped centres to the true ones: what is left once the error every tag shares
+    (the origin's own orientation error times each tag's distance) is taken out."""
+    origin = truth[ORIGIN].tag2world.inv()
+    tags = [t for t in mapped if t.key != ORIGIN and t.key in truth and t.covariance is not None]
+    centres = np.array([t.tag2world.t for t in tags])
+    true = np.array([(origin * truth[t.key].tag2world).t for t in tags])
+    sigma = np.array([np.sqrt(np.diag(t.covariance)[3:]) for t in tags if t.covariance is not None])
+    fit = fit_rigid(centres, true)
+    return float(np.mean(np.abs(fit.apply(centres) - true) <= 2.0 * sigma))
 
 
 def locate(layout: Layout, views: int, scratch: Path) -> None:
@@ -156,7 +175,7 @@ def locate(layout: Layout, views: int, scratch: Path) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--views", type=int, default=500)
-    parser.add_argument("--coverage-renders", type=int, default=4)
+    parser.add_argument("--coverage-renders", type=int, default=16)
     parser.add_argument("--coverage-views", type=int, default=200)
     parser.add_argument("--locate-views", type=int, default=120)
     parser.add_argument("--workers", type=int, default=2)
