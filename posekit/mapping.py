@@ -17,9 +17,12 @@
    normal equations (a Schur complement, so a step solves for the tags alone), and a Huber
    loss, each corner weighted by its covariance (``Detection.corner_covariance``), in
    undistorted pixels, so that pinhole and fisheye lenses are alike. The origin tag (or the
-   partial layout's tags) stays fixed and fixes the frame. (``scipy.optimize.least_squares``
-   with ``jac_sparsity`` was tried first: on 80 views it stopped at its 200-evaluation limit,
-   unconverged at chi-square per degree of freedom 27; this converges in 0.3 s at 1.56.)
+   partial layout's tags) stays fixed and fixes the frame. ``scipy.optimize.least_squares``
+   was tried twice and does not converge at this size: with ``jac_sparsity`` (finite
+   differences), 200 evaluations on 80 views ended at chi-square per degree of freedom 27;
+   with the analytic sparse Jacobian, LSMR and the Huber loss (trust-region reflective,
+   ``x_scale="jac"``), 500 evaluations on 200 views (12 s) ended at 9.3 from the same start.
+   This LM, with the cameras eliminated, reaches 1.75 there in under 2 s.
 
 Each tag's covariance comes from the solve: the Gauss-Newton inverse with the cameras
 eliminated (a Schur complement). It is scaled by the fit's chi-square per degree of freedom,

@@ -239,8 +239,7 @@ class Tracker:
             If ``time_s`` is not a finite number or goes back in time.
         """
         self._add(detections, time_s, None)
-        resolved = [self._release(self._pending.popleft()) for _ in range(len(self._pending))]
-        return resolved[-1].detections
+        return self.flush()[-1].detections
 
     def push(
         self, detections: Sequence[Detection], time_s: float, item: Any = None
