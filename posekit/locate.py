@@ -209,6 +209,18 @@ def locate_from_pose(detection: Detection, camera: Camera, layout: Layout) -> Ca
     is used as it is (not refined again: started from the worse solution, a refinement often
     slides into the other).
 
+    Parameters
+    ----------
+    detection : Detection
+        A posed detection of a tag of ``layout``.
+    camera : Camera
+    layout : Layout
+
+    Returns
+    -------
+    CameraLocation
+        Used: that tag alone; its covariance from the tag's corners.
+
     Raises
     ------
     InvalidInputError
@@ -311,8 +323,8 @@ def resolve_with_layout(
     more than ``LAYOUT_AGREEMENT_DEG`` from the prediction is not consistent with the camera:
     its pose is left as the corners chose it and it is listed in ``dropped``.
     A camera solved from one tag alone took that tag's own choice, so it resolves nothing:
-    the tag keeps ``resolved_by="single"`` (a track may still resolve it, and
-    :func:`locate_from_pose` gives the camera its choice implies).
+    the tag takes the camera's solution but keeps ``resolved_by="single"`` (a track may
+    still resolve it, and :func:`locate_from_pose` gives the camera its choice implies).
 
     Parameters
     ----------
@@ -336,7 +348,7 @@ def resolve_with_layout(
     for det in detections:
         key = (det.family, det.id)
         pose = det.pose
-        if pose is None or key not in layout or key in location.dropped or alone:
+        if pose is None or key not in layout or key in location.dropped:
             out.append(det)
             continue
         predicted = (location.world2cam * layout[key].tag2world).R
@@ -350,7 +362,7 @@ def resolve_with_layout(
             inconsistent.append(key)
             out.append(det)
             continue
-        out.append(det.with_pose(pose.choose(other < chosen, "layout")))
+        out.append(det.with_pose(pose.choose(other < chosen, "single" if alone else "layout")))
     if inconsistent:
         location = replace(
             location,
