@@ -12,10 +12,12 @@ sightings instead:
   alternative's excess chi-square over the chosen pose's at the corners' sigma, clipped to
   ``EVIDENCE_CLIP``): a sighting whose two solutions explain the corners equally well hardly
   counts;
-- a straight line in time is fitted to the votes of the last ``window`` sightings (weighted
-  least squares), so that a tag turning through frontal, whose tilt passes through zero and
-  changes sign, is followed rather than averaged away;
-- the written solution is the one whose tilt is nearer the line at the frame's time.
+- a curve in time is fitted to the votes of the last ``window`` sightings, and of the later
+  ones within ``lag_s`` where the frame is held for them (weighted least squares: a parabola
+  where votes lie on both sides of the frame, else a straight line), so that a tag turning
+  through frontal, whose tilt passes through zero and changes sign, is followed rather than
+  averaged away;
+- the written solution is the one whose tilt is nearer the curve at the frame's time.
 
 A run of frames whose corners favour the wrong solution is outvoted by the sightings around it
 as long as their evidence outweighs it; no state but the window is kept, so a wrong choice
@@ -102,9 +104,10 @@ class _Track:
         return self.first + len(self.times) - 1
 
     def tilt_at(self, number: int, window: int, lag_s: float) -> FloatArray:
-        """The tilt the votes give at vote ``number``'s time: a weighted straight-line fit in
-        time to the ``window`` votes up to it and to the later ones within ``lag_s`` (the
-        weighted mean with fewer than 3 votes, or all at one time)."""
+        """The tilt the votes give at vote ``number``'s time: a weighted fit in time to the
+        ``window`` votes up to it and to the later ones within ``lag_s``; a parabola where
+        :data:`BRACKET` votes lie on each side, else a straight line (the weighted mean with
+        fewer than 3 votes, or all at one time)."""
         at = number - self.first
         time_s = self.times[at]
         stop = at + 1
@@ -121,7 +124,7 @@ class _Track:
         # more safely past the newest vote.
         later = stop - at - 1
         degree = 2 if later >= BRACKET and at - begin >= BRACKET else 1
-        return _line_at_zero(times, votes, weights, degree)
+        return _fit_at_zero(times, votes, weights, degree)
 
     def forget_before(self, number: int) -> None:
         """Drop the votes numbered below ``number``."""
@@ -387,7 +390,7 @@ def _evidence(det: Detection) -> float:
     return float(np.clip(excess / sigma**2, -EVIDENCE_CLIP, EVIDENCE_CLIP))
 
 
-def _line_at_zero(
+def _fit_at_zero(
     times: FloatArray, values: FloatArray, weights: FloatArray, degree: int = 1
 ) -> FloatArray:
     """A weighted least-squares polynomial in time (a straight line by default) through
@@ -408,6 +411,6 @@ def _constant_velocity(poses: Sequence[tuple[float, Transform]], time_s: float) 
         return newest
     rotvecs = Rotation.from_matrix(np.array([p.R @ newest.R.T for _t, p in poses])).as_rotvec()
     values = np.hstack([rotvecs, np.array([p.t for _t, p in poses])])
-    at = _line_at_zero(times - (time_s - poses[-1][0]), values, np.ones(len(poses)))
+    at = _fit_at_zero(times - (time_s - poses[-1][0]), values, np.ones(len(poses)))
     R = Rotation.from_rotvec(at[:3]).as_matrix() @ newest.R
     return Transform(R, at[3:])
