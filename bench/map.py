@@ -9,7 +9,9 @@ Run: ``.venv/bin/python bench/map.py [--views 500] [--coverage-renders 16] [--co
    tag, as the median over the choice of origin among the 0.16 m tags, for the map and for
    its initialisation (single-tag poses chained along the graph), side by side. Targets:
    position <= 1 mm RMS, rotation <= 0.05 deg RMS, map >= 5x better in position than the
-   initialisation, 500 views in <= 60 s on 2 cores.
+   initialisation, 500 views in <= 60 s on 2 cores. The same map again with
+   ``--solver least_squares`` (scipy's), its time against the default's and the largest
+   difference between the two maps.
 2. **Honest sigmas.** ``--coverage-renders`` noise renders of one ``--coverage-views`` walk,
    each mapped. The share of tag position errors (relative to the map's origin) within
    2 sigma per axis, pooled. Target 0.90-0.99. Errors relative to the origin share its own
@@ -52,7 +54,7 @@ def config_for(folder: Path) -> DetectorConfig:
     )
 
 
-def mapped(folder: Path, workers: int, out: Path) -> tuple[object, float]:
+def mapped(folder: Path, workers: int, out: Path, solver: str = "lm") -> tuple[object, float]:
     start = time.perf_counter()
     solution, summary = map_files(
         inputs=[folder / "images"],
@@ -62,6 +64,7 @@ def mapped(folder: Path, workers: int, out: Path) -> tuple[object, float]:
         workers=workers,
         force=True,
         quiet=True,
+        solver=solver,
     )
     assert not summary.failures, summary.failures[:3]
     return solution, time.perf_counter() - start
@@ -100,6 +103,15 @@ def accuracy(views: int, workers: int, scratch: Path) -> Layout:
     print(
         f"map vs initialisation: position {p_init / p_map:.1f}x better (target >= 5), "
         f"rotation {r_init / r_map:.1f}x better; targets position <= 1 mm, rotation <= 0.05 deg"
+    )
+    other, other_s = mapped(folder, workers, scratch / "map_ls.yaml", solver="least_squares")
+    gap = max(
+        float(np.abs(tag.tag2world.t - other.layout[tag.key].tag2world.t).max())  # type: ignore[attr-defined]
+        for tag in solution.layout  # type: ignore[attr-defined]
+    )
+    print(
+        f"--solver least_squares: {other_s:.1f} s, {other_s / seconds:.2f}x the time of lm "
+        f"(detection included in both); tag positions differ by {1e6 * gap:.3f} um at most"
     )
     return solution.layout  # type: ignore[attr-defined,no-any-return]
 

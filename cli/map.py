@@ -10,6 +10,7 @@ from typing import Any
 from posekit.batch import map_files
 from posekit.errors import UsageError
 from posekit.layout import Layout, TagKey
+from posekit.mapping import SOLVERS
 
 from .common import add_detector_arguments, detector_config, engine_options
 
@@ -37,6 +38,14 @@ def add_parser(commands: Any) -> None:
         help="the tag whose frame is the world's (x right and y up on its face, z out)",
     )
     parser.add_argument("--out", required=True, metavar="FILE", help="the layout (YAML)")
+    parser.add_argument(
+        "--solver",
+        choices=SOLVERS,
+        default="lm",
+        help="the bundle adjustment: posekit's Levenberg-Marquardt with the cameras "
+        "eliminated (default), or scipy.optimize.least_squares with the cameras projected "
+        "out (the same optimum, about 5x slower to solve)",
+    )
     parser.add_argument(
         "--report",
         metavar="DIR",
@@ -77,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
         recursive=args.recursive,
         force=args.force,
         quiet=args.quiet,
+        solver=args.solver,
         **engine_options(args),
     )
     for group in solution.groups:

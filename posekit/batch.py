@@ -27,7 +27,7 @@ from posekit.engines.local import as_client, run_batch
 from posekit.errors import InvalidInputError, OutputError, OutputExistsError
 from posekit.inputs import expand_inputs, frame_rate, is_live, read_live
 from posekit.locate import locate_from_pose
-from posekit.mapping import solve_map
+from posekit.mapping import SOLVERS, solve_map
 from posekit.orientation import angle_between
 from posekit.pipeline import (
     DetectorConfig,
@@ -561,17 +561,22 @@ def map_files(
     scheduler: str | None = None,
     ship_bytes: bool = False,
     executor: Executor | Any | None = None,
+    solver: str = "lm",
 ) -> tuple[MapSolution, BatchSummary]:
     """``posekit map``: detect the tags of every input, map them
     (:func:`posekit.mapping.solve_map`) and write the layout to ``out`` (YAML).
 
-    ``config`` needs a camera and the tags' sizes; ``origin`` or ``fixed`` as for
-    ``solve_map``; the engine arguments as for :func:`detect_files`. Returns the map and the
-    detection batch's summary (failed inputs are left out of the map).
+    ``config`` needs a camera and the tags' sizes; ``origin``, ``fixed`` and ``solver`` as
+    for ``solve_map``; the engine arguments as for :func:`detect_files`. Returns the map and
+    the detection batch's summary (failed inputs are left out of the map).
     """
     camera = config.camera
     if camera is None:
         raise InvalidInputError("Expected a calibrated camera to map with, got none.")
+    if solver not in SOLVERS:  # before the detection, not after it
+        raise InvalidInputError(
+            f"Expected solver to be one of {', '.join(SOLVERS)}, got {solver!r}."
+        )
     target = Path(out)
     if target.exists() and not force:
         raise OutputExistsError(f"{target}: already exists.")
@@ -586,7 +591,7 @@ def map_files(
     config = replace(config, keep_detections=True, layout=None)
     with _batch(inputs, config, options, every, recursive) as (results, total):
         summary = _drive(results, total, _Discard(), quiet=quiet, warn=warn, keep=keep)
-    solution = solve_map(per_image, camera, origin=origin, fixed=fixed, names=names)
+    solution = solve_map(per_image, camera, origin=origin, fixed=fixed, names=names, solver=solver)
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
         target.write_text(

@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import glob
 import math
+import queue
+import threading
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Generator, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +32,7 @@ __all__ = [
     "frame_time",
     "is_live",
     "iter_units",
+    "prefetch",
     "read_frames",
     "read_live",
 ]
@@ -147,6 +150,63 @@ def iter_units(items: Iterable[tuple[str, str]], *, every: int = 1) -> Iterator[
             yield Unit(source, name)
         else:
             yield from read_frames(FrameRange(source, name, 0, None, every))
+
+
+#: Units a :func:`prefetch` thread reads ahead at most.
+PREFETCH_DEPTH = 8
+
+
+def prefetch(units: Iterable[Unit], depth: int = PREFETCH_DEPTH) -> Generator[Unit, None, None]:
+    """The same units, read ahead by a thread: a video decodes its next frames while the
+    caller detects tags in this one.
+
+    OpenCV's decoder and the AprilTag library both release the GIL, so the two share the
+    process's cores. At most ``depth`` units wait (a 1280x720 frame is 2.8 MB). An error in
+    ``units`` is raised here, where the caller reads the unit it stopped at; stopping early
+    (closing this iterator) stops the thread at its next unit.
+    """
+    check_int(depth, "depth", 1)
+    waiting: queue.Queue[tuple[str, object]] = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def put(item: tuple[str, object]) -> bool:
+        while not stop.is_set():
+            try:
+                waiting.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def read() -> None:
+        source = iter(units)
+        try:
+            for unit in source:
+                if not put(("unit", unit)):
+                    return
+            put(("end", None))
+        except BaseException as exc:  # re-raised in the caller's thread
+            put(("error", exc))
+        finally:
+            close = getattr(source, "close", None)
+            if close is not None:
+                close()  # a video's capture is released in the thread that read it
+
+    reader = threading.Thread(target=read, name="posekit-prefetch", daemon=True)
+    reader.start()
+    try:
+        while True:
+            kind, item = waiting.get()
+            if kind == "end":
+                return
+            if kind == "error":
+                assert isinstance(item, BaseException)
+                raise item
+            assert isinstance(item, Unit)
+            yield item
+    finally:
+        stop.set()
+        reader.join()
 
 
 def read_frames(frames: FrameRange) -> Iterator[Unit]:

@@ -13,21 +13,36 @@
    (:func:`~posekit.locate.locate_camera`). Tags that no chain reaches form groups of their
    own. Each group is reported by name and left unmapped.
 3. **One bundle adjustment.** Every corner of every image, over every tag pose and camera pose
-   at once: Levenberg-Marquardt with analytic Jacobians, the cameras eliminated from the
-   normal equations (a Schur complement, so a step solves for the tags alone), and a Huber
-   loss, each corner weighted by its covariance (``Detection.corner_covariance``), in
-   undistorted pixels, so that pinhole and fisheye lenses are alike. The origin tag (or the
-   partial layout's tags) stays fixed and fixes the frame. ``scipy.optimize.least_squares``
-   was tried twice and does not converge at this size: with ``jac_sparsity`` (finite
-   differences), 200 evaluations on 80 views ended at chi-square per degree of freedom 27;
-   with the analytic sparse Jacobian, LSMR and the Huber loss (trust-region reflective,
-   ``x_scale="jac"``), 500 evaluations on 200 views (12 s) ended at 9.3 from the same start.
-   This LM, with the cameras eliminated, reaches 1.75 there in under 2 s.
+   at once, with a Huber loss, each corner weighted by its covariance
+   (``Detection.corner_covariance``), in undistorted pixels, so that pinhole and fisheye
+   lenses are alike. The origin tag (or the partial layout's tags) stays fixed and fixes the
+   frame. Two solvers reach the same optimum (``solver=``):
+
+   - ``"lm"`` (the default): Levenberg-Marquardt with analytic Jacobians and the cameras
+     eliminated from the normal equations (a Schur complement, so a step solves for the tags
+     alone).
+   - ``"least_squares"``: ``scipy.optimize.least_squares`` (trust-region reflective, its
+     Huber loss) over the tags, every camera solved for the tags at each evaluation
+     (variable projection), with an analytic Jacobian that is sparse by image. On a 200-view
+     room walk the two maps differ by 3 nm and the fit's chi-square agrees to 7 digits; it
+     took 10.4 s against 2.0 s, most of it in the trust-region solver's SVD of the dense
+     Jacobian (``bench/map.py``, 500 views with detection: 28.9 s against 16.3 s). Over
+     the tags and cameras together ``least_squares`` does not converge at this size: with
+     ``jac_sparsity`` (finite differences), 200 evaluations on 80 views ended at chi-square
+     per degree of freedom 27; with the analytic sparse Jacobian and LSMR, 500 evaluations on
+     200 views ended at 9.3, where the optimum is 1.75. With the cameras projected out, LSMR
+     still stopped short (200 evaluations, 2.5), so the Jacobian goes to the exact
+     trust-region solver dense (9600 x 174 there).
 
 Each tag's covariance comes from the solve: the Gauss-Newton inverse with the cameras
-eliminated (a Schur complement). It is scaled by the fit's chi-square per degree of freedom,
-since the corner covariances are not exact. It is relative to the fixed tags: the origin's own
-error is not in it.
+eliminated (a Schur complement). Each tag's corner covariances are first scaled by what its
+own residuals show (variance components), then grown by how much its residuals repeat from
+one image to the next (:func:`serial_inflation`): neighbouring views of a walk share their
+corner errors, and counting them as independent made the sigmas too small (``bench/map.py``:
+per-axis 2-sigma coverage of positions 0.920 pooled over 16 noise renders of a 200-view walk,
+0.448-1.0 per render; with the inflation 0.962, 0.701-1.0; over 16 renders of other seeds
+0.909 and 0.973). It is relative to the fixed tags, which define the frame; the errors of
+their corners reach the other tags through the cameras and are in it.
 """
 
 from __future__ import annotations
@@ -37,6 +52,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
+from scipy.optimize import least_squares
+from scipy.sparse import coo_matrix
 from scipy.spatial.transform import Rotation
 
 from posekit.camera import Camera
@@ -47,7 +64,15 @@ from posekit.locate import locate_camera
 from posekit.pose import corner_covariance_ideal, tag_object_points
 from posekit.transform import Transform
 
-__all__ = ["AGREEMENT_DEG", "HUBER_SIGMA", "MapSolution", "map_layout", "solve_map"]
+__all__ = [
+    "AGREEMENT_DEG",
+    "HUBER_SIGMA",
+    "SOLVERS",
+    "MapSolution",
+    "map_layout",
+    "serial_inflation",
+    "solve_map",
+]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -57,11 +82,18 @@ AGREEMENT_DEG = 3.0
 AGREEMENT_SHARE = 0.05
 #: The Huber loss's corner: residuals beyond this many standard errors count linearly.
 HUBER_SIGMA = 3.0
-#: Levenberg-Marquardt iterations at most (it converges in 5-20).
+#: The bundle adjustment's solvers (``solve_map(solver=...)``): posekit's own
+#: Levenberg-Marquardt, and ``scipy.optimize.least_squares``.
+SOLVERS = ("lm", "least_squares")
+#: Levenberg-Marquardt iterations at most (it converges in 5-20), and least_squares's
+#: evaluations at most.
 MAX_ITERATIONS = 100
 #: Rounds of per-tag variance components: each tag's corner covariances scaled by what its
 #: own residuals show, and the solve run again.
 VARIANCE_ROUNDS = 2
+#: The most a tag's corner covariance grows for errors that run on between images
+#: (:func:`serial_inflation`).
+MAX_INFLATION = 25.0
 
 
 @dataclass(frozen=True)
@@ -135,6 +167,7 @@ def map_layout(
     *,
     origin: TagKey | None = None,
     fixed: Layout | None = None,
+    solver: str = "lm",
 ) -> Layout:
     """Every seen tag's pose in the frame of the ``origin`` tag (or of a ``fixed`` layout).
 
@@ -148,13 +181,15 @@ def map_layout(
         The tag whose frame is the world's. One of ``origin`` and ``fixed`` is needed.
     fixed : Layout, optional
         Tags whose poses are known; they stay fixed and the others join their frame.
+    solver : {"lm", "least_squares"}
+        As for :func:`solve_map`.
 
     Returns
     -------
     Layout
         The mapped tags, each with its covariance (:class:`MapSolution` has the rest).
     """
-    return solve_map(detections_per_image, camera, origin=origin, fixed=fixed).layout
+    return solve_map(detections_per_image, camera, origin=origin, fixed=fixed, solver=solver).layout
 
 
 def solve_map(
@@ -164,6 +199,7 @@ def solve_map(
     origin: TagKey | None = None,
     fixed: Layout | None = None,
     names: Sequence[str] = (),
+    solver: str = "lm",
 ) -> MapSolution:
     """The tags' poses, the cameras' poses and the diagnostics of one map (module docstring).
 
@@ -180,6 +216,11 @@ def solve_map(
         Known tags instead of (or besides) an origin: they stay fixed.
     names : sequence of str, optional
         The images' names, kept in the solution for reports.
+    solver : {"lm", "least_squares"}
+        The bundle adjustment: posekit's Levenberg-Marquardt with the cameras eliminated
+        (the default), or ``scipy.optimize.least_squares`` over the tags with the cameras
+        projected out, which reaches the same optimum at about 5x the solve's time (module
+        docstring).
 
     Returns
     -------
@@ -188,9 +229,13 @@ def solve_map(
     Raises
     ------
     InvalidInputError
-        If neither ``origin`` nor ``fixed`` is given, or no image sees the origin or a fixed
-        tag.
+        If neither ``origin`` nor ``fixed`` is given, no image sees the origin or a fixed
+        tag, or ``solver`` is not one of :data:`SOLVERS`.
     """
+    if solver not in SOLVERS:
+        raise InvalidInputError(
+            f"Expected solver to be one of {', '.join(SOLVERS)}, got {solver!r}."
+        )
     if origin is None and fixed is None:
         raise InvalidInputError("Expected an origin tag or a fixed layout, got neither.")
     known: dict[TagKey, Transform] = {}
@@ -220,7 +265,7 @@ def solve_map(
     used = [s for s in sightings if s.key in chained and s.image in cameras]
     free = [key for key in chained if key not in known]
     solved, solved_cameras, covariance, residual, chi2_dof = _adjust(
-        chained, cameras, used, free, camera
+        chained, cameras, used, free, camera, solver
     )
     tags = {
         key: LayoutTag(key[0], key[1], sizes[key], pose, covariance.get(key, np.zeros((6, 6))))
@@ -434,10 +479,10 @@ class _Problem:
         whitened: FloatArray = np.einsum("nij,nj->ni", self.whiten, error)
         return whitened
 
-    def jacobians(self) -> tuple[FloatArray, FloatArray]:
-        """Whitened Jacobians at the current poses: (n, 8, 6) in the tag's parameters
-        (rotation in its own frame, position in the world) and (n, 8, 6) in the camera's
-        (rotation about the camera's axes, position)."""
+    def _projection(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """At the current poses: each sighting's tag rotation (n, 3, 3), its corners in the
+        world and rotated into the camera (n, 4, 3 each), and d(u, v)/d(camera point)
+        (n, 4, 2, 3)."""
         R, t = self._tag_poses(self.tag_R, self.tag_t)
         Rc, tc = self.cam_R[self.obs_cam], self.cam_t[self.obs_cam]
         world = np.einsum("nij,nkj->nki", R, self.objects) + t[:, None]  # (n, 4, 3)
@@ -445,16 +490,30 @@ class _Problem:
         cam = rotated + tc[:, None]
         x, y, z = cam[..., 0], cam[..., 1], cam[..., 2]
         K = self.K
-        dproj = np.zeros(cam.shape[:2] + (2, 3))  # d(u, v) / d(camera point)
+        dproj = np.zeros(cam.shape[:2] + (2, 3))
         dproj[..., 0, 0] = K[0, 0] / z
         dproj[..., 0, 1] = K[0, 1] / z
         dproj[..., 0, 2] = -(K[0, 0] * x + K[0, 1] * y) / z**2
         dproj[..., 1, 1] = K[1, 1] / z
         dproj[..., 1, 2] = -K[1, 1] * y / z**2
+        return R, world, rotated, dproj
+
+    def camera_jacobian(self) -> FloatArray:
+        """Whitened Jacobians in the cameras' parameters alone, (n, 8, 6)."""
+        _R, _world, rotated, dproj = self._projection()
         # Camera: p = exp(d) Rc w + tc  ->  dp/dd = -[Rc w]x, dp/dtc = I.
         d_cam = np.concatenate(
             [-_skew(rotated), np.broadcast_to(np.eye(3), rotated.shape + (3,))], axis=-1
         )
+        J_cam = np.einsum("nkab,nkbc->nkac", dproj, d_cam).reshape(-1, 8, 6)
+        whitened: FloatArray = np.einsum("nij,njk->nik", self.whiten, J_cam)
+        return whitened
+
+    def jacobians(self) -> tuple[FloatArray, FloatArray]:
+        """Whitened Jacobians at the current poses: (n, 8, 6) in the tag's parameters
+        (rotation in its own frame, position in the world) and (n, 8, 6) in the camera's
+        (rotation about the camera's axes, position)."""
+        R, world, _rotated, dproj = self._projection()
         # Tag: w = Rt exp(d) X + tt  ->  dw/dd = -Rt [X]x, dw/dtt = I; dp/dw = Rc.
         d_world = np.concatenate(
             [
@@ -463,13 +522,33 @@ class _Problem:
             ],
             axis=-1,
         )
-        d_tag = np.einsum("nij,nkjl->nkil", Rc, d_world)
-        J_cam = np.einsum("nkab,nkbc->nkac", dproj, d_cam).reshape(-1, 8, 6)
+        d_tag = np.einsum("nij,nkjl->nkil", self.cam_R[self.obs_cam], d_world)
         J_tag = np.einsum("nkab,nkbc->nkac", dproj, d_tag).reshape(-1, 8, 6)
-        return (
-            np.einsum("nij,njk->nik", self.whiten, J_tag),
-            np.einsum("nij,njk->nik", self.whiten, J_cam),
-        )
+        return np.einsum("nij,njk->nik", self.whiten, J_tag), self.camera_jacobian()
+
+    def camera_blocks(self, J_cam: FloatArray, weight: FloatArray) -> FloatArray:
+        """Each camera's weighted normal matrix, (n_c, 6, 6)."""
+        V = np.zeros((len(self.images), 6, 6))
+        np.add.at(V, self.obs_cam, np.einsum("nji,njk->nik", J_cam * weight[..., None], J_cam))
+        return V
+
+    def solve_cameras(self, iterations: int, tolerance: float = 1e-8) -> FloatArray:
+        """Every camera's pose for the current tags (Gauss-Newton, Huber-reweighted, each
+        camera on its own), from where they are; the whitened residuals at the end."""
+        for _ in range(iterations):
+            r = self.residuals(self.tag_R, self.tag_t, self.cam_R, self.cam_t)
+            _cost, weight = _huber(r)
+            J_cam = self.camera_jacobian()
+            g = np.zeros((len(self.images), 6))
+            np.add.at(g, self.obs_cam, np.einsum("nji,nj->ni", J_cam * weight[..., None], r))
+            V = self.camera_blocks(J_cam, weight) + 1e-12 * np.eye(6)
+            d = -np.linalg.solve(V, g[..., None])[..., 0]
+            self.cam_R = Rotation.from_rotvec(d[:, :3]).as_matrix() @ self.cam_R
+            self.cam_t = self.cam_t + d[:, 3:]
+            if np.abs(d).max() < tolerance:
+                break
+        out: FloatArray = self.residuals(self.tag_R, self.tag_t, self.cam_R, self.cam_t)
+        return out
 
     def normal_equations(
         self, r: FloatArray, weight: FloatArray
@@ -580,12 +659,158 @@ def _levenberg_marquardt(problem: _Problem) -> tuple[FloatArray, float, FloatArr
     return r, cost, weight
 
 
+def _right_jacobian(rotvec: FloatArray) -> FloatArray:
+    """SO(3)'s right Jacobians of rotation vectors (n, 3): d exp(v + e) = exp(v) exp(J e)."""
+    theta = np.linalg.norm(rotvec, axis=1)[:, None, None]
+    safe = np.where(theta < 1e-8, 1.0, theta)
+    a = np.where(theta < 1e-8, 0.5, (1.0 - np.cos(safe)) / safe**2)
+    b = np.where(theta < 1e-8, 1.0 / 6.0, (safe - np.sin(safe)) / safe**3)
+    K = _skew(rotvec)
+    out: FloatArray = np.eye(3) - a * K + b * (K @ K)
+    return out
+
+
+#: Camera iterations at most per evaluation of ``least_squares``'s residuals (they start
+#: where the last evaluation left them), and before its first.
+CAMERA_ITERATIONS, FIRST_CAMERA_ITERATIONS = 20, 100
+
+
+def _least_squares(problem: _Problem) -> tuple[FloatArray, float, FloatArray]:
+    """The same bundle adjustment by ``scipy.optimize.least_squares``: trust-region
+    reflective with the Huber loss (corner :data:`HUBER_SIGMA`), over the free tags' poses,
+    with every camera solved for the tags at each evaluation (variable projection, Golub and
+    Pereyra). Its Jacobian is analytic: the tags' columns with the cameras' part projected
+    out, each image's rows touching only the tags it sees. It is built sparse and handed over
+    dense, for the exact trust-region solver: with LSMR, 200 evaluations on 200 views did not
+    converge. It reaches the Levenberg-Marquardt's optimum (the same cost to 7 digits) at
+    about 5x its time. Returns as :func:`_levenberg_marquardt` does."""
+    base_R, base_t = problem.tag_R.copy(), problem.tag_t.copy()
+    free = np.flatnonzero(problem.obs_tag >= 0)
+    # Pairs (o, q) of sightings in one image, q of a free tag: o's rows get q's tag's columns.
+    pair_o, k = np.nonzero(problem.obs_cam[:, None] == problem.obs_cam[free][None, :])
+    pair_q = free[k]
+    rows = np.concatenate([pair_o, free])
+    cols = np.concatenate([problem.obs_tag[pair_q], problem.obs_tag[free]])
+    shape = (8 * len(problem.obs_cam), 6 * problem.n_tags)
+    at: list[FloatArray] = []
+
+    def move(x: FloatArray) -> FloatArray:
+        if at and np.array_equal(at[0], x):
+            return at[1]
+        steps = x.reshape(-1, 6)
+        problem.tag_R = base_R @ Rotation.from_rotvec(steps[:, :3]).as_matrix()
+        problem.tag_t = base_t + steps[:, 3:]
+        r = problem.solve_cameras(CAMERA_ITERATIONS)
+        at[:] = [x.copy(), r]
+        return r
+
+    def residuals(x: FloatArray) -> FloatArray:
+        out: FloatArray = move(x).ravel()
+        return out
+
+    def jacobian(x: FloatArray) -> FloatArray:
+        r = move(x)
+        _cost, weight = _huber(r)
+        J_tag, J_cam = problem.jacobians()
+        J_tag[free, :, :3] = (
+            J_tag[free, :, :3] @ _right_jacobian(x.reshape(-1, 6)[:, :3])[problem.obs_tag[free]]
+        )
+        # d(camera)/d(tag) = -V^-1 J_cam^T W J_tag, per image (the cameras' own optimum).
+        V_inv = np.linalg.inv(problem.camera_blocks(J_cam, weight) + 1e-12 * np.eye(6))
+        wJ_cam = J_cam * weight[..., None]
+        moved = np.einsum(
+            "nij,njk->nik",
+            V_inv[problem.obs_cam[pair_q]],
+            np.einsum("nji,njk->nik", wJ_cam[pair_q], J_tag[pair_q]),
+        )
+        blocks = np.concatenate([-np.einsum("nij,njk->nik", J_cam[pair_o], moved), J_tag[free]])
+        r_index = (rows[:, None, None] * 8 + np.arange(8)[None, :, None]).repeat(6, axis=2)
+        c_index = (cols[:, None, None] * 6 + np.arange(6)[None, None, :]).repeat(8, axis=1)
+        sparse = coo_matrix(
+            (blocks.ravel(), (r_index.ravel(), c_index.ravel())), shape=shape
+        ).tocsr()  # duplicates summed
+        dense: FloatArray = sparse.toarray()
+        return dense
+
+    if problem.n_tags:
+        problem.solve_cameras(FIRST_CAMERA_ITERATIONS)
+        result = least_squares(
+            residuals,
+            np.zeros(6 * problem.n_tags),
+            jac=jacobian,
+            method="trf",
+            tr_solver="exact",
+            loss="huber",
+            f_scale=HUBER_SIGMA,
+            x_scale="jac",
+            ftol=1e-8,
+            xtol=1e-10,
+            gtol=1e-10,
+            max_nfev=MAX_ITERATIONS,
+        )
+        r = move(result.x)
+    else:
+        r = problem.solve_cameras(FIRST_CAMERA_ITERATIONS)
+    cost, weight = _huber(r)
+    return r, cost, weight
+
+
+def serial_inflation(
+    residuals: FloatArray, keys: Sequence[TagKey], images: Sequence[int]
+) -> FloatArray:
+    """How much each sighting's corner covariance grows because its tag's errors run on
+    from image to image.
+
+    Photos of a walk or frames of a video see each tag from nearly the same place in
+    neighbouring images, so the corners' errors repeat: n sightings carry the information of
+    fewer. For each tag, its sightings' residual vectors in image order are a series; its
+    long-run variance against its variance is ``1 + 2 sum_k w_k rho_k``, with ``rho_k`` the
+    lag-k autocorrelation and the Bartlett weights ``w_k = 1 - k / (L + 1)`` over
+    ``L = floor(4 (n / 100) ** (2 / 9))`` lags (Newey and West's estimator with their
+    automatic lag count). Independent errors give about 1; a series of images each shown
+    twice gives about 1.8.
+
+    Parameters
+    ----------
+    residuals : ndarray, shape (n, m)
+        Each sighting's whitened residuals.
+    keys : sequence of (family, id)
+        Each sighting's tag.
+    images : sequence of int
+        Each sighting's image index (the order of the series).
+
+    Returns
+    -------
+    ndarray, shape (n,)
+        Each sighting's factor, its tag's, clipped to 1-25.
+    """
+    out = np.ones(len(keys))
+    rows_of: dict[TagKey, list[int]] = {}
+    for i, key in enumerate(keys):
+        rows_of.setdefault(key, []).append(i)
+    for rows in rows_of.values():
+        rows.sort(key=lambda i: images[i])
+        series = residuals[rows]
+        n = len(rows)
+        variance = float((series * series).sum())
+        if n < 3 or variance <= 0.0:
+            continue
+        lags = min(int(4.0 * (n / 100.0) ** (2.0 / 9.0)), n - 1)
+        total = 1.0
+        for k in range(1, lags + 1):
+            rho = float((series[:-k] * series[k:]).sum()) / variance
+            total += 2.0 * (1.0 - k / (lags + 1.0)) * rho
+        out[rows] = np.clip(total, 1.0, MAX_INFLATION)
+    return out
+
+
 def _adjust(
     tags: Mapping[TagKey, Transform],
     cameras: Mapping[int, Transform],
     sightings: Sequence[_Sighting],
     free: Sequence[TagKey],
     camera: Camera,
+    solver: str = "lm",
 ) -> tuple[
     dict[TagKey, Transform],
     dict[int, Transform],
@@ -596,7 +821,8 @@ def _adjust(
     """The bundle adjustment (Levenberg-Marquardt on the tags with the cameras eliminated,
     Huber-weighted): tag poses (the ``free`` ones), camera poses, the tags' covariances."""
     problem = _Problem(tags, cameras, sightings, free, camera)
-    r, cost, weight = _levenberg_marquardt(problem)
+    solve = _least_squares if solver == "least_squares" else _levenberg_marquardt
+    r, cost, weight = solve(problem)
     n_obs = len(sightings)
     dof = max(8 * n_obs - 6 * (problem.n_tags + len(problem.images)), 1)
     chi2_dof = cost / dof
@@ -612,8 +838,10 @@ def _adjust(
             f = per_obs[mine].sum() / (8.0 * mine.sum() * redundancy)
             factor[mine] = np.clip(f, 1.0 / 4.0, 25.0)
         problem.whiten = problem.whiten / np.sqrt(factor)[:, None, None]
-        r, cost, weight = _levenberg_marquardt(problem)
-    _d_tag, _d_cam, S = problem.step(0.0, r, weight)
+        r, cost, weight = solve(problem)
+    # Neighbouring images share their corner errors: each tag's sightings count as fewer.
+    inflation = serial_inflation(r, [s.key for s in sightings], [s.image for s in sightings])
+    _d_tag, _d_cam, S = problem.step(0.0, r, weight / inflation[:, None])
     covariance: dict[TagKey, FloatArray] = {}
     if problem.n_tags:
         # After the variance components the fit's chi-square per degree of freedom is about

@@ -130,6 +130,66 @@ def test_a_fisheye_walk_maps_as_well() -> None:
     assert len(solution.layout) >= 25
 
 
+def test_least_squares_reaches_the_same_map(room) -> None:
+    """``solver="least_squares"`` (scipy's trust-region reflective with the Huber loss, the
+    cameras projected out) and posekit's Levenberg-Marquardt end at the same optimum: tag
+    positions within a micrometre, the same chi-square and sigmas, both near the truth."""
+    truth, camera, detections = room
+    lm = solve_map(detections, camera, origin=ORIGIN)
+    scipy_map = solve_map(detections, camera, origin=ORIGIN, solver="least_squares")
+    assert set(lm.layout.tags) == set(scipy_map.layout.tags)
+    for key in lm.layout.tags:
+        a, b = lm.layout[key].tag2world, scipy_map.layout[key].tag2world
+        assert np.abs(a.t - b.t).max() < 1e-6
+        assert np.allclose(lm.sigma(key)[1], scipy_map.sigma(key)[1], rtol=1e-3, atol=1e-9)
+    assert scipy_map.chi2_dof == pytest.approx(lm.chi2_dof, rel=1e-5)
+    _own, per_origin = compare_layouts(scipy_map.layout, truth.layout)
+    assert float(np.median([e.position_rms_m for e in per_origin])) < 0.0025
+
+
+def test_an_unknown_solver_is_named() -> None:
+    with pytest.raises(InvalidInputError, match="Expected solver to be one of lm, least_squares"):
+        solve_map([[]], posekit.Camera.from_fov(1280, 720, 70.0), origin=ORIGIN, solver="gn")
+
+
+def test_serial_inflation_counts_repeated_errors_once() -> None:
+    """Independent residuals count in full (factor about 1); each sighting shown twice in a
+    row about 1.8; an AR(1) series with lag-1 correlation 0.5 the Newey-West value, 2.2
+    (200 sightings: 4 lags); the tags are taken apart and each ordered by image."""
+    from posekit.mapping import serial_inflation
+
+    rng = np.random.default_rng(3)
+    white = rng.normal(size=(200, 8))
+    twice = np.repeat(white[:100], 2, axis=0)
+    ar = np.zeros((200, 8))
+    for i in range(1, 200):
+        ar[i] = 0.5 * ar[i - 1] + np.sqrt(0.75) * rng.normal(size=8)
+    residuals = np.concatenate([white, twice, ar])
+    keys = [("tag36h11", 1)] * 200 + [("tag36h11", 2)] * 200 + [("tag36h11", 3)] * 200
+    images = list(range(200)) * 3
+    order = rng.permutation(600)  # the input's order is not the images'
+    factor = serial_inflation(
+        residuals[order], [keys[i] for i in order], [images[i] for i in order]
+    )
+    by_tag = {key[1]: factor[[keys[i] == key for i in order]] for key in set(keys)}
+    assert all(np.ptp(values) == 0.0 for values in by_tag.values())
+    assert 1.0 <= by_tag[1][0] < 1.15
+    assert 1.6 < by_tag[2][0] < 2.0
+    assert 1.8 < by_tag[3][0] < 2.7
+
+
+def test_a_walk_shown_twice_is_not_twice_as_sure(room) -> None:
+    """Every view given twice in a row repeats its corner errors exactly: the sigmas must
+    not shrink by 1/sqrt(2) (0.707, what independent sightings would give). Measured 0.83:
+    the walk's own neighbouring views already repeat part of their errors, and the
+    duplicates move that part to longer lags."""
+    _truth, camera, detections = room
+    once = solve_map(detections, camera, origin=ORIGIN)
+    twice = solve_map([d for d in detections for _ in range(2)], camera, origin=ORIGIN)
+    ratio = [twice.sigma(key)[1] / once.sigma(key)[1] for key in once.layout.tags if key != ORIGIN]
+    assert 0.78 < float(np.median(ratio)) < 1.0
+
+
 def test_layout_files_carry_the_covariance(tmp_path: Path, room) -> None:
     """The map's file reads back with each tag's covariance, and a bad one is refused."""
     _truth, camera, detections = room

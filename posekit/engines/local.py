@@ -27,7 +27,7 @@ import cv2
 
 from posekit.detect import Detector
 from posekit.errors import EngineError
-from posekit.inputs import Unit, iter_units
+from posekit.inputs import Unit, iter_units, prefetch
 from posekit.pipeline import DetectorConfig, Pipeline, UnitResult
 from posekit.validation import check_int
 
@@ -315,7 +315,10 @@ def _results(
                     yield from results if results is not None else _retry_alone(pool, lost)
 
     try:
-        for chunk in _chunks(iter_units(items, every=every), CHUNK):
+        units = iter_units(items, every=every)
+        if isinstance(executor, InlineExecutor):
+            units = prefetch(units)  # decode the next frames while this one is detected
+        for chunk in _chunks(units, CHUNK):
             pending.append((chunk, submit(chunk)))
             yield from drain(window - 1)
         yield from drain(0)
