@@ -118,7 +118,10 @@ class Camera:
         object.__setattr__(self, "height", None if self.height is None else int(self.height))
         self.K.setflags(write=False)
         self.dist.setflags(write=False)
-        object.__setattr__(self, "_distorted", bool(np.any(self.dist != 0.0)))
+        # A fisheye lens with zero coefficients is still equidistant (r = f theta), not a
+        # pinhole (r = f tan theta): it is always undistorted.
+        distorted = self.model == "fisheye" or bool(np.any(self.dist != 0.0))
+        object.__setattr__(self, "_distorted", distorted)
 
     # Constructors ---------------------------------------------------------------------------
 
@@ -241,6 +244,9 @@ class Camera:
 
     @property
     def has_distortion(self) -> bool:
+        """Whether pixels must be undistorted to be pinhole pixels: a pinhole model with a
+        coefficient that is not zero, or any fisheye model (its zero-coefficient case is
+        the equidistant projection, not the pinhole one)."""
         return self._distorted
 
     def key(self) -> tuple[bytes, bytes, int | None, int | None, str]:

@@ -226,3 +226,22 @@ def test_to_file_into_a_missing_folder_names_the_file(tmp_path) -> None:
         camera.to_file(target)
     camera.to_file(tmp_path / "camera.yaml")
     assert Camera.from_file(tmp_path / "camera.yaml").K[0, 0] == 900.0
+
+
+def test_a_fisheye_lens_with_zero_coefficients_is_still_undistorted() -> None:
+    """OpenCV's fisheye model with k1..k4 = 0 is the equidistant projection (r = f theta), not
+    the pinhole one (r = f tan theta): its pixels must still be undistorted. Read as a
+    pinhole, a point 40 deg off axis lands 87 px away (corners of tags 4.4 px off on renders)."""
+    import cv2
+
+    K = np.array([[620.0, 0.0, 639.5], [0.0, 620.0, 359.5], [0.0, 0.0, 1.0]])
+    camera = Camera(K, np.zeros(4), model="fisheye")
+    assert camera.has_distortion
+    angles = np.radians([0.0, 10.0, 25.0, 40.0])
+    points = np.stack([np.sin(angles), np.zeros(4), np.cos(angles)], -1).reshape(-1, 1, 3)
+    pixels, _ = cv2.fisheye.projectPoints(points, np.zeros(3), np.zeros(3), K, np.zeros(4))
+    ideal = camera.undistort_points(pixels.reshape(-1, 2))
+    pinhole = points[:, 0, :2] / points[:, 0, 2:] * 620.0 + [639.5, 359.5]
+    np.testing.assert_allclose(ideal, pinhole, atol=1e-6)
+    np.testing.assert_allclose(camera.distort_points(pinhole), pixels.reshape(-1, 2), atol=1e-6)
+    assert abs(pixels[3, 0, 0] - pinhole[3, 0]) > 85.0
