@@ -765,7 +765,8 @@ def serial_inflation(
     neighbouring images, so the corners' errors repeat: n sightings carry the information of
     fewer. For each tag, its sightings' residual vectors in image order are a series; its
     long-run variance against its variance is ``1 + 2 sum_k w_k rho_k``, with ``rho_k`` the
-    lag-k autocorrelation and the Bartlett weights ``w_k = 1 - k / (L + 1)`` over
+    lag-k autocorrelation (uncentred: an error that persists counts as repeating) and the
+    Bartlett weights ``w_k = 1 - k / (L + 1)`` over
     ``L = floor(4 (n / 100) ** (2 / 9))`` lags (Newey and West's estimator with their
     automatic lag count). Independent errors give about 1; a series of images each shown
     twice gives about 1.8.
