@@ -16,7 +16,7 @@ from posekit.errors import InvalidInputError
 from posekit.families import Family, get_family
 from posekit.image import GrayImage, to_gray
 from posekit.pose import estimate_pose
-from posekit.refine import refine_quads_many
+from posekit.refine import refine_quads_many, straighten_corners
 from posekit.validation import check_positive
 
 __all__ = ["BACKENDS", "Detector", "Found", "TagSizes", "detect"]
@@ -39,6 +39,19 @@ class Found(NamedTuple):
     detections: list[Detection]
     #: The camera for this image's size (None without a camera or a field of view).
     camera: Camera | None
+
+
+def _straightened(detections: list[Detection], camera: Camera) -> list[Detection]:
+    """The tags the edge fit left alone, their corners moved off the straight lines the
+    AprilTag library fits to sides a distorted lens curves (:func:`straighten_corners`)."""
+    declined = [i for i, d in enumerate(detections) if not d.refined]
+    if not declined or not camera.has_distortion:
+        return detections
+    moved = straighten_corners(np.array([detections[i].corners for i in declined]), camera)
+    out = list(detections)
+    for i, corners in zip(declined, moved, strict=True):
+        out[i] = detections[i].with_corners(corners, refined=False)
+    return out
 
 
 class Detector:
@@ -66,7 +79,8 @@ class Detector:
         Size per id (``{3: 0.08}``) or per ``(family, id)``.
     refine : bool
         Fit the four sides of each tag for sub-pixel corners (default True). A tag whose fit
-        fails keeps the backend's corners (``Detection.refined`` is False).
+        fails keeps the backend's corners (``Detection.refined`` is False); with a distorted
+        lens, the apriltag backend's are straightened first (``straighten_corners``).
     **options
         Backend tuning with the libraries' defaults: apriltag ``decimate=2.0, blur=0.0,
         refine_edges=True, threads=1``, and per family ``max_hamming`` and ``min_margin``
@@ -245,6 +259,8 @@ class Detector:
                 ]
                 for ds, image_fits in zip(batch, fits, strict=True)
             ]
+            if self.backend_name == "apriltag" and self.camera is not None:
+                batch = [_straightened(ds, self.camera) for ds in batch]
         return [self._posed(ds, f.camera) for ds, f in zip(batch, found, strict=True)]
 
     def _posed(self, detections: list[Detection], camera: Camera | None) -> list[Detection]:

@@ -28,7 +28,7 @@ import numpy.typing as npt
 from posekit.camera import Camera, corners_jacobian
 from posekit.validation import FloatArray
 
-__all__ = ["EdgeFit", "refine_corners", "refine_quads", "refine_quads_many"]
+__all__ = ["EdgeFit", "refine_corners", "refine_quads", "refine_quads_many", "straighten_corners"]
 
 _F = np.float32
 Float32Array = npt.NDArray[np.float32]
@@ -534,6 +534,60 @@ def _intersect(normals: FloatArray, rho: FloatArray) -> FloatArray:
         ],
         -1,
     )
+
+
+#: Points per side, and fixed-point rounds, of :func:`straighten_corners`.
+_CURVE_POINTS, _STRAIGHTEN_ROUNDS = 16, 3
+
+
+def _line_fit_corners(corners: FloatArray, camera: Camera) -> FloatArray:
+    """The corners a detector that fits straight lines in the image reports for a quad whose
+    true corners are ``corners`` (T, 4, 2): each side is straight in ideal pixels, curved in
+    the image; a least-squares line through its image meets its neighbours'."""
+    ideal = camera.undistort_points(corners)
+    t = (np.arange(_CURVE_POINTS) + 0.5) / _CURVE_POINTS
+    start, end = ideal, np.roll(ideal, -1, axis=1)
+    along = start[:, :, None] + t[None, None, :, None] * (end - start)[:, :, None]
+    curve = camera.distort_points(along.reshape(-1, 2)).reshape(along.shape)  # (T, 4, N, 2)
+    centre = curve.mean(axis=2)
+    _u, _s, vt = np.linalg.svd(curve - centre[:, :, None])
+    normals = vt[:, :, 1]  # least-squares line: across the points' main direction
+    rho = (normals * centre).sum(-1)
+    out: FloatArray = _intersect(normals, rho)  # side i runs from corner i to corner i+1
+    return out
+
+
+def straighten_corners(corners: FloatArray, camera: Camera) -> FloatArray:
+    """Corners of quads found by fitting straight lines in a distorted image, moved to where
+    the sides, straight in ideal pixels, really meet.
+
+    The AprilTag library fits a line to each side's edge pixels in the image; with lens
+    distortion the sides are curves, and the lines' intersections sit off the corners
+    (outwards from the image centre with barrel and fisheye lenses). This finds corners whose
+    line-fit image is the detector's: ``c <- c + (detected - line_fit(c))``, a few rounds.
+    On a fisheye room walk (fx 620) the corners the edge fit leaves alone moved from 0.041 px
+    outwards on average to 0.0005 px, their error from 0.116 to 0.100 px (median).
+
+    Parameters
+    ----------
+    corners : ndarray, shape (T, 4, 2)
+        The detector's corners, in posekit's order.
+    camera : Camera
+        With distortion (else the corners come back as they are).
+
+    Returns
+    -------
+    ndarray, shape (T, 4, 2)
+    """
+    detected: FloatArray = np.array(corners, dtype=np.float64).reshape(-1, 4, 2)
+    if not camera.has_distortion or len(detected) == 0:
+        return detected
+    estimate = detected.copy()
+    for _ in range(_STRAIGHTEN_ROUNDS):
+        estimate = estimate + (detected - _line_fit_corners(estimate, camera))
+    ok = np.isfinite(estimate).all(axis=(1, 2))
+    out: FloatArray = np.where(ok[:, None, None], estimate, detected)
+    return out
 
 
 def refine_quads(

@@ -425,3 +425,56 @@ def test_a_wrong_camera_type_is_refused_even_after_a_camera_less_call() -> None:
     assert posekit.detect(image, tag_size=0.16) == []
     with pytest.raises(InvalidInputError, match=r"posekit\.Camera, got str"):
         posekit.detect(image, camera="camera.yaml", tag_size=0.16)  # type: ignore[arg-type]
+
+
+def test_straightening_undoes_a_line_fit_on_curved_sides() -> None:
+    """The model behind ``straighten_corners``: sides straight in ideal pixels, curved by a
+    fisheye lens, fitted with straight lines in the image, meet away from the true corners;
+    straightening those line-fit corners finds the true ones again."""
+    from posekit.refine import _line_fit_corners, straighten_corners
+
+    K = np.array([[620.0, 0.0, 639.5], [0.0, 620.0, 359.5], [0.0, 0.0, 1.0]])
+    camera = Camera(K, np.array([-0.02, 0.004, 0.0, 0.0]), 1280, 720, model="fisheye")
+    true = np.array(
+        [
+            [[100.0, 100.0], [140.0, 102.0], [138.0, 140.0], [99.0, 139.0]],
+            [[1100.0, 600.0], [1150.0, 605.0], [1145.0, 660.0], [1098.0, 652.0]],
+        ]
+    )
+    fitted = _line_fit_corners(true, camera)
+    assert np.abs(fitted - true).max() > 0.05  # the rim's curvature moves them
+    np.testing.assert_allclose(straighten_corners(fitted, camera), true, atol=1e-3)
+    pinhole = Camera(K, np.zeros(5), 1280, 720)
+    assert np.array_equal(straighten_corners(fitted, pinhole), fitted)
+
+
+def test_tags_the_fit_leaves_alone_lose_the_lens_curvature_bias() -> None:
+    """Fisheye room views (fx 620): tags with cells under ``MIN_CELL_PX`` keep the AprilTag
+    library's corners, which sat 0.041 px outward from the image centre on average (straight
+    lines through curved sides); straightened, 0.0023 px. Measured over 12 views."""
+    from data_synth.evaluate import match_detections
+    from data_synth.render import render_scene
+    from data_synth.room import room_specs
+    from data_synth.spec import CameraSpec
+
+    lens = CameraSpec(620.0, 620.0, 639.5, 359.5, dist=(-0.02, 0.004, 0.0, 0.0), model="fisheye")
+    room, specs = room_specs(12, seed=1, camera=lens)
+    model = specs[0].camera_model()
+    sizes = {tag.key: tag.size for tag in room.layout}
+    detector = Detector(("tag36h11", "tag25h9"), camera=model, tag_sizes=sizes)
+    library = Detector(("tag36h11", "tag25h9"), camera=model, tag_sizes=sizes, refine=False)
+    outward: dict[str, list[float]] = {"posekit": [], "library": []}
+    for spec in specs:
+        image, truths = render_scene(spec)
+        mine, _ = match_detections(detector.detect(image), truths)
+        theirs, _ = match_detections(library.detect(image), truths)
+        for m, lib in zip(mine, theirs, strict=True):
+            if m.detection is None or m.detection.refined or lib.detection is None:
+                continue
+            radial = m.truth.corners - model.K[:2, 2]
+            radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+            for name, found in (("posekit", m.detection), ("library", lib.detection)):
+                outward[name] += list(((found.corners - m.truth.corners) * radial).sum(1))
+    assert len(outward["posekit"]) > 100
+    assert np.mean(outward["library"]) > 0.03
+    assert abs(np.mean(outward["posekit"])) < 0.01
