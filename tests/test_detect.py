@@ -448,11 +448,10 @@ def test_straightening_undoes_a_line_fit_on_curved_sides() -> None:
     assert np.array_equal(straighten_corners(fitted, pinhole), fitted)
 
 
-def test_tags_the_fit_leaves_alone_lose_the_lens_curvature_bias() -> None:
-    """Fisheye room views (fx 620): tags with cells under ``MIN_CELL_PX`` keep the AprilTag
-    library's corners, which sat 0.041 px outward from the image centre on average (straight
-    lines through curved sides); straightened, 0.0023 px. Measured over 12 views."""
-    from data_synth.evaluate import match_detections
+@pytest.fixture(scope="module")
+def fisheye_room() -> tuple:
+    """12 fisheye room views (fx 620): the camera, each view's truth, and its detections
+    with and without the edge fit."""
     from data_synth.render import render_scene
     from data_synth.room import room_specs
     from data_synth.spec import CameraSpec
@@ -463,18 +462,53 @@ def test_tags_the_fit_leaves_alone_lose_the_lens_curvature_bias() -> None:
     sizes = {tag.key: tag.size for tag in room.layout}
     detector = Detector(("tag36h11", "tag25h9"), camera=model, tag_sizes=sizes)
     library = Detector(("tag36h11", "tag25h9"), camera=model, tag_sizes=sizes, refine=False)
-    outward: dict[str, list[float]] = {"posekit": [], "library": []}
+    views = []
     for spec in specs:
         image, truths = render_scene(spec)
-        mine, _ = match_detections(detector.detect(image), truths)
-        theirs, _ = match_detections(library.detect(image), truths)
+        views.append((truths, detector.detect(image), library.detect(image)))
+    return model, views
+
+
+def test_tags_the_fit_leaves_alone_lose_the_lens_curvature_bias(fisheye_room: tuple) -> None:
+    """Tags with cells under ``MIN_CELL_PX`` keep the AprilTag library's corners, which sat
+    0.041 px outward from the image centre on average (straight lines through curved sides);
+    straightened, 0.0023 px."""
+    from data_synth.evaluate import match_detections
+
+    model, views = fisheye_room
+    outward: dict[str, list[float]] = {"posekit": [], "library": []}
+    for truths, found, raw in views:
+        mine, _ = match_detections(found, truths)
+        theirs, _ = match_detections(raw, truths)
         for m, lib in zip(mine, theirs, strict=True):
             if m.detection is None or m.detection.refined or lib.detection is None:
                 continue
             radial = m.truth.corners - model.K[:2, 2]
             radial /= np.linalg.norm(radial, axis=1, keepdims=True)
-            for name, found in (("posekit", m.detection), ("library", lib.detection)):
-                outward[name] += list(((found.corners - m.truth.corners) * radial).sum(1))
+            for name, det in (("posekit", m.detection), ("library", lib.detection)):
+                outward[name] += list(((det.corners - m.truth.corners) * radial).sum(1))
     assert len(outward["posekit"]) > 100
     assert np.mean(outward["library"]) > 0.03
     assert abs(np.mean(outward["posekit"])) < 0.01
+
+
+def test_unrefined_corner_covariance_follows_the_lens(fisheye_room: tuple) -> None:
+    """Corners without an edge fit get an isotropic covariance in the image, carried into
+    ideal pixels by the lens's Jacobian. Against the truth their chi-square per degree of
+    freedom has median 1.6 (2.9 when it was isotropic in ideal pixels, where the fisheye
+    rim stretches errors 2-3x)."""
+    from data_synth.evaluate import match_detections
+    from posekit.pose import corner_covariance_ideal
+
+    model, views = fisheye_room
+    chi2 = []
+    for truths, found, _raw in views:
+        for m in match_detections(found, truths)[0]:
+            det = m.detection
+            if det is None or det.pose is None or det.refined:
+                continue
+            error = model.undistort_points(det.corners) - model.undistort_points(m.truth.corners)
+            error = error.reshape(8)
+            chi2.append(float(error @ np.linalg.solve(corner_covariance_ideal(det, model), error)))
+    assert len(chi2) > 30
+    assert 0.6 < np.median(chi2) / 8.0 < 2.2

@@ -119,14 +119,15 @@ def test_a_partial_layout_stays_fixed_and_the_rest_joins_its_frame(room) -> None
 
 def test_a_fisheye_walk_maps_as_well() -> None:
     """The lens from the camera file: a fisheye room walk (fx 620) maps every seen tag. Its
-    errors are 5.5 mm against 1.4 mm for a pinhole of the same focal length, with corner
-    residuals of 0.17 px against 0.06: the fisheye path loses accuracy somewhere (the
-    closing note of the map issue says so); a lens ignored would be far worse."""
+    errors are 3.9 mm against 1.4 mm for a pinhole of the same focal length (5.5 mm before
+    the corners the edge fit declines were straightened and given covariances that follow
+    the lens); corner residuals are 0.16 px against 0.06 in undistorted pixels, which the
+    fisheye's rim stretches. A lens ignored would be far worse."""
     lens = CameraSpec(620.0, 620.0, 639.5, 359.5, dist=(-0.02, 0.004, 0.0, 0.0), model="fisheye")
     truth, camera, detections = walk(45, lens)
     solution = solve_map(detections, camera, origin=ORIGIN)
     _own, per_origin = compare_layouts(solution.layout, truth.layout)
-    assert float(np.median([e.position_rms_m for e in per_origin])) < 0.008  # pinhole: 0.0014
+    assert float(np.median([e.position_rms_m for e in per_origin])) < 0.0045  # pinhole: 0.0014
     assert len(solution.layout) >= 25
 
 
