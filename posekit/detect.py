@@ -45,7 +45,7 @@ def _straightened(detections: list[Detection], camera: Camera) -> list[Detection
     """The tags the edge fit left alone, their corners moved off the straight lines the
     AprilTag library fits to sides a distorted lens curves (:func:`straighten_corners`)."""
     declined = [i for i, d in enumerate(detections) if not d.refined]
-    if not declined or not camera.has_distortion:
+    if not declined:
         return detections
     moved = straighten_corners(np.array([detections[i].corners for i in declined]), camera)
     out = list(detections)
@@ -259,8 +259,9 @@ class Detector:
                 ]
                 for ds, image_fits in zip(batch, fits, strict=True)
             ]
-            if self.backend_name == "apriltag" and self.camera is not None:
-                batch = [_straightened(ds, self.camera) for ds in batch]
+            camera = self.camera
+            if self.backend_name == "apriltag" and camera is not None and camera.has_distortion:
+                batch = [_straightened(ds, camera) for ds in batch]
         return [self._posed(ds, f.camera) for ds, f in zip(batch, found, strict=True)]
 
     def _posed(self, detections: list[Detection], camera: Camera | None) -> list[Detection]:

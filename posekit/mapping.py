@@ -526,11 +526,16 @@ class _Problem:
         J_tag = np.einsum("nkab,nkbc->nkac", dproj, d_tag).reshape(-1, 8, 6)
         return np.einsum("nij,njk->nik", self.whiten, J_tag), self.camera_jacobian()
 
-    def camera_blocks(self, J_cam: FloatArray, weight: FloatArray) -> FloatArray:
-        """Each camera's weighted normal matrix, (n_c, 6, 6)."""
+    def camera_system(
+        self, J_cam: FloatArray, weight: FloatArray, r: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Each camera's weighted normal matrix (n_c, 6, 6) and gradient (n_c, 6)."""
+        wJ_cam = J_cam * weight[..., None]
         V = np.zeros((len(self.images), 6, 6))
-        np.add.at(V, self.obs_cam, np.einsum("nji,njk->nik", J_cam * weight[..., None], J_cam))
-        return V
+        g = np.zeros((len(self.images), 6))
+        np.add.at(V, self.obs_cam, np.einsum("nji,njk->nik", wJ_cam, J_cam))
+        np.add.at(g, self.obs_cam, np.einsum("nji,nj->ni", wJ_cam, r))
+        return V, g
 
     def solve_cameras(self, iterations: int, tolerance: float = 1e-8) -> FloatArray:
         """Every camera's pose for the current tags (Gauss-Newton, Huber-reweighted, each
@@ -538,11 +543,8 @@ class _Problem:
         for _ in range(iterations):
             r = self.residuals(self.tag_R, self.tag_t, self.cam_R, self.cam_t)
             _cost, weight = _huber(r)
-            J_cam = self.camera_jacobian()
-            g = np.zeros((len(self.images), 6))
-            np.add.at(g, self.obs_cam, np.einsum("nji,nj->ni", J_cam * weight[..., None], r))
-            V = self.camera_blocks(J_cam, weight) + 1e-12 * np.eye(6)
-            d = -np.linalg.solve(V, g[..., None])[..., 0]
+            V, g = self.camera_system(self.camera_jacobian(), weight, r)
+            d = -np.linalg.solve(V + 1e-12 * np.eye(6), g[..., None])[..., 0]
             self.cam_R = Rotation.from_rotvec(d[:, :3]).as_matrix() @ self.cam_R
             self.cam_t = self.cam_t + d[:, 3:]
             if np.abs(d).max() < tolerance:
@@ -556,14 +558,11 @@ class _Problem:
         """The weighted normal equations' blocks: tags (U, dense), cameras (V, 6x6 each),
         tag-camera (W, per observation), and the gradients of each."""
         J_tag, J_cam = self.jacobians()
-        wJ_tag, wJ_cam = J_tag * weight[..., None], J_cam * weight[..., None]
-        n_t, n_c = self.n_tags, len(self.images)
+        wJ_tag = J_tag * weight[..., None]
+        n_t = self.n_tags
         U = np.zeros((n_t, 6, n_t, 6))
-        V = np.zeros((n_c, 6, 6))
         g_tag = np.zeros((n_t, 6))
-        g_cam = np.zeros((n_c, 6))
-        np.add.at(V, self.obs_cam, np.einsum("nji,njk->nik", wJ_cam, J_cam))
-        np.add.at(g_cam, self.obs_cam, np.einsum("nji,nj->ni", wJ_cam, r))
+        V, g_cam = self.camera_system(J_cam, weight, r)
         free = self.obs_tag >= 0
         tags = self.obs_tag[free]
         blocks = np.einsum("nji,njk->nik", wJ_tag[free], J_tag[free])
@@ -716,7 +715,8 @@ def _least_squares(problem: _Problem) -> tuple[FloatArray, float, FloatArray]:
             J_tag[free, :, :3] @ _right_jacobian(x.reshape(-1, 6)[:, :3])[problem.obs_tag[free]]
         )
         # d(camera)/d(tag) = -V^-1 J_cam^T W J_tag, per image (the cameras' own optimum).
-        V_inv = np.linalg.inv(problem.camera_blocks(J_cam, weight) + 1e-12 * np.eye(6))
+        V, _g = problem.camera_system(J_cam, weight, r)
+        V_inv = np.linalg.inv(V + 1e-12 * np.eye(6))
         wJ_cam = J_cam * weight[..., None]
         moved = np.einsum(
             "nij,njk->nik",

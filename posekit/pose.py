@@ -380,24 +380,23 @@ def corner_covariance_ideal(detection: Detection, camera: Camera) -> FloatArray:
     Jacobian too: on fisheye room views the chi-square per degree of freedom of such corners
     against the truth fell from 2.9 to 1.6 (median), the fisheye map's error from 5.4 to 3.9 mm.
     """
-    if detection.corner_covariance is None:
+    rms = 0.0
+    if detection.corner_covariance is None and detection.pose is not None:
         # The corners' own scatter: the better solution's error, whichever pose was chosen.
-        pose = detection.pose
-        rms = min(s.reprojection_error for s in pose.solutions) if pose is not None else 0.0
-        if not camera.has_distortion:
+        rms = min(s.reprojection_error for s in detection.pose.solutions)
+    if not camera.has_distortion:
+        if detection.corner_covariance is None:
             return _isotropic_corner_covariance(rms)
+        return np.asarray(detection.corner_covariance, dtype=np.float64)
+    J = corners_jacobian(camera.undistort_points, detection.corners)
+    if detection.corner_covariance is None:
         # Isotropic in the image, where the detector measured them; the error (in ideal
         # pixels) brought back by the lens's mean stretch at the corners.
-        J = corners_jacobian(camera.undistort_points, detection.corners)
-        stretch = float(np.sqrt(abs(np.linalg.det(J))) ** (1.0 / 4.0))
+        stretch = float(abs(np.linalg.det(J)) ** (1.0 / 8.0))
         image_cov = _isotropic_corner_covariance(rms / max(stretch, 1e-12))
-        ideal_cov: FloatArray = J @ image_cov @ J.T
-        return ideal_cov
-    cov = np.asarray(detection.corner_covariance, dtype=np.float64)
-    if not camera.has_distortion:
-        return cov
-    J = corners_jacobian(camera.undistort_points, detection.corners)
-    result: FloatArray = J @ cov @ J.T
+    else:
+        image_cov = np.asarray(detection.corner_covariance, dtype=np.float64)
+    result: FloatArray = J @ image_cov @ J.T
     return result
 
 
