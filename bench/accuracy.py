@@ -16,6 +16,11 @@ Columns, per preset (rendered, ground truth):
 - ``corner``: median corner error (px) on the tags *every* row found, so the rows compare on the
   same tags; ``own``: the median over the row's own detections;
 - ``rot`` / ``range``: median rotation error (deg) and range error (%) on the common tags;
+- ``chi2``: the mean, over the row's own detections, of the corners' chi-square per degree of
+  freedom against the truth under the covariance posekit reports for them
+  (``data_synth.evaluate.corner_chi2``; 1 where it is honest), and ``chi2 med`` its median
+  over the chi-square median's (0.918), which the few corners with a large systematic error
+  do not move;
 - ``ms`` and ``x d2``: time per image (best of ``--passes``) and its ratio to ``library d2``.
 
 Per shared real set (``../shared/realdata``, skipped when absent): recall of the tags the
@@ -39,7 +44,7 @@ import numpy as np
 
 import posekit
 from data_synth.dataset import dataset_specs
-from data_synth.evaluate import Match, detector_for, match_detections
+from data_synth.evaluate import Match, corner_chi2, detector_for, match_detections
 from data_synth.render import TagTruth, render_scene
 from posekit.backends.apriltag import APRILTAG_PIXEL_OFFSET, from_library
 from posekit.detection import Detection
@@ -51,6 +56,8 @@ REAL_SETS = {
     "dt-apriltags-duckietown": "*.png",
 }
 Run = Callable[[GrayImage], list[Detection]]
+#: The median of a chi-square of 8 degrees of freedom, per degree of freedom.
+CHI2_MEDIAN_8 = 0.9180
 
 
 def library(families: Sequence[str], decimate: float) -> Run:
@@ -142,18 +149,21 @@ def bench_preset(preset: str, scenes: int, seed: int, passes: int) -> None:
     )
     print(
         f"{'row':12s} {'recall':>7s} {'ghosts':>6s} {'corner':>7s} {'own':>7s} "
-        f"{'rot':>7s} {'range':>7s} {'flips':>5s} {'ms':>6s} {'x d2':>5s}"
+        f"{'rot':>7s} {'range':>7s} {'flips':>5s} {'chi2':>6s} {'chi2 med':>8s} {'ms':>6s} "
+        f"{'x d2':>5s}"
     )
     for name, (matches, ghosts, seconds) in results.items():
         shared = [m for m in matches if key(m) in common]
         found = [m for m in matches if m.detection is not None]
+        chi2 = [corner_chi2(m, camera) for m in found]
         print(
             f"{name:12s} {len(found) / max(len(matches), 1):7.3f} {ghosts:6d} "
             f"{_median([e for m in shared for e in m.corner_errors]):7.4f} "
             f"{_median([e for m in found for e in m.corner_errors]):7.4f} "
             f"{_median([m.rotation_error_deg for m in shared]):7.4f} "
             f"{_median([m.range_error_pct for m in shared]):7.4f} "
-            f"{sum(m.flipped for m in shared):5d} {seconds * 1e3:6.1f} {seconds / bare:5.2f}"
+            f"{sum(m.flipped for m in shared):5d} {np.nanmean(chi2) if chi2 else np.nan:6.2f} "
+            f"{_median(chi2) / CHI2_MEDIAN_8:8.2f} {seconds * 1e3:6.1f} {seconds / bare:5.2f}"
         )
 
 

@@ -1,7 +1,7 @@
 """Camera pose from several tags (``posekit.locate_camera``) and body orientation from tag
 positions (``posekit.body_orientation``), on rendered scenes, against single tags in the same run.
 
-Run: ``.venv/bin/python bench/locate.py [--scenes 40] [--noise-renders 200]``
+Run: ``.venv/bin/python bench/locate.py [--scenes 40] [--noise-renders 200] [--board-scenes 200]``
 
 1. Boards of 4-12 tags on a wall, random camera poses: median rotation and position error of
    the joint pose against the best single tag of the same image (the one nearest the truth,
@@ -13,6 +13,13 @@ Run: ``.venv/bin/python bench/locate.py [--scenes 40] [--noise-renders 200]``
 4. Three tags 0.5 m apart on a body at 3 m: median error of the orientation from their
    positions (as measured, and fitted to the body's declared shape) against each tag's own
    rotation.
+5. Covariance over many scenes (issue 12, item 5): 3x3 boards of 0.10 m tags, the camera
+   1-3.5 m from the board's centre, up to 60 deg off its normal, one render each; the share
+   of scenes whose camera-position error lies within the reported 2-sigma region (3-D
+   Mahalanobis distance squared <= 8.02, the 95.45 % point of a chi-square of 3 degrees of
+   freedom; target 0.90-0.99), split by the tags' cell size in pixels, with the error along
+   the line of sight over its reported sigma (a mean away from 0 is a bias the covariance
+   does not hold) and the lateral Mahalanobis distance squared per degree of freedom.
 """
 
 from __future__ import annotations
@@ -174,6 +181,68 @@ def covariance(renders: int) -> None:
     )
 
 
+#: The 95.45 % point (2 sigma) of a chi-square of 3 degrees of freedom.
+CHI2_3_2SIGMA = 8.0249
+
+
+def small_boards(scenes: int) -> None:
+    rng = np.random.default_rng(5)
+    size = 0.10
+    tags = [
+        {
+            "id": i,
+            "center": [(i % 3 - 1) * 0.15, (i // 3 - 1) * 0.15, 0.0],
+            "quat_xyzw": [0, 0, 0, 1],
+        }
+        for i in range(9)
+    ]
+    layout = Layout.from_dict({"size": size, "tags": tags})
+    rows = []  # (cell px, inside, error along the line of sight / sigma, lateral m2 / 2)
+    for s in range(scenes):
+        distance = rng.uniform(1.0, 3.5)
+        off, azimuth = np.radians(rng.uniform(0.0, 60.0)), rng.uniform(0.0, 2 * np.pi)
+        position = distance * np.array(
+            [np.sin(off) * np.cos(azimuth), np.sin(off) * np.sin(azimuth), np.cos(off)]
+        )
+        z = -position / distance  # looking at the board's centre, image up along world y
+        y = -(np.array([0.0, 1.0, 0.0]) - z[1] * z)
+        y /= np.linalg.norm(y)
+        turn = Rotation.from_euler("xyz", rng.uniform(-5, 5, 3), degrees=True).as_matrix()
+        cam2world = Transform(np.column_stack([np.cross(y, z), y, z]) @ turn, position)
+        image, camera = render(layout, cam2world, seed=5000 + s)
+        dets = posekit.detect(image, camera=camera, tag_size=size)
+        if len(dets) < 2:
+            continue
+        located = locate_camera(dets, camera, layout)
+        error = located.cam2world.t - position
+        C = located.covariance[3:, 3:]
+        sight = position / distance
+        across = np.linalg.svd(np.eye(3) - np.outer(sight, sight))[0][:, :2]
+        lateral = across.T @ error
+        rows.append(
+            (
+                CAMERA.fx * size / distance / 8,
+                float(error @ np.linalg.solve(C, error)) <= CHI2_3_2SIGMA,
+                float(error @ sight / np.sqrt(sight @ C @ sight)),
+                float(lateral @ np.linalg.solve(across.T @ C @ across, lateral)) / 2,
+            )
+        )
+    table = np.array(rows)
+    print(
+        f"5. 3x3 boards of {size:g} m tags at 1-3.5 m, up to 60 deg off the normal, {len(table)} "
+        f"scenes: camera position within its 2-sigma region in {table[:, 1].mean():.3f} "
+        "(target 0.90-0.99)"
+    )
+    for low, high in ((0.0, 4.5), (4.5, 6.0), (6.0, np.inf)):
+        part = table[(table[:, 0] >= low) & (table[:, 0] < high)]
+        if len(part):
+            print(
+                f"   cells {low:g}-{high:g} px: {len(part)} scenes, within {part[:, 1].mean():.3f};"
+                f" error along the line of sight / sigma: mean {part[:, 2].mean():.2f}, std "
+                f"{part[:, 2].std():.2f}; lateral Mahalanobis^2 per dof {part[:, 3].mean():.2f}"
+            )
+
+
 def body(scenes: int) -> None:
     rng = np.random.default_rng(3)
     plain, shaped, per_tag = [], [], []
@@ -213,11 +282,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", type=int, default=40)
     parser.add_argument("--noise-renders", type=int, default=200)
+    parser.add_argument("--board-scenes", type=int, default=200)
     args = parser.parse_args()
     boards(args.scenes)
     moved_tag(args.scenes)
     covariance(args.noise_renders)
     body(args.scenes)
+    small_boards(args.board_scenes)
 
 
 if __name__ == "__main__":

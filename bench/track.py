@@ -8,7 +8,10 @@ Run: ``.venv/bin/python bench/track.py [--frames 300] [--seeds 11 12 13] [--pass
    live source) and tracked as ``posekit track`` does a recording (``lag_s=LAG_S``), at 30
    frames/s, with the tracked flips costing over ``FLIP_COST_DEG`` of rotation error; and the
    sightings each wrote (none may be dropped). Target: on sequences whose per-frame choice is
-   wrong in >= 10 % of frames, tracked <= 0.5 %.
+   wrong in >= 10 % of frames, tracked <= 0.5 %. Beside them, ``oracle votes``: the tracker's
+   own curve fit (``window`` back, ``LAG_S`` ahead) given every sighting's vote with the
+   side taken from the truth, equal weights: the wrong rate of choosing by the curve when no
+   vote is wrong, a floor for any tracker that decides by a tilt curve fitted in time.
 2. **Smoothing.** The static tag's rotation and position jitter (the frame-to-frame spread of
    the errors after the first smoothing window), tracked and with ``smooth=1.5``. Target: the
    rotation jitter falls >= 3x.
@@ -40,7 +43,7 @@ from posekit.batch import DetectorConfig, track_files
 from posekit.camera import Camera
 from posekit.detect import Detector
 from posekit.image import load_image
-from posekit.track import LAG_S, Tracker, track_sequence
+from posekit.track import LAG_S, WINDOW, Tracker, _Track, tilt, track_sequence
 
 FPS = 30.0
 WARMUP = 10
@@ -63,6 +66,8 @@ def run_sequence(folder: Path, smooth: float | None = None) -> dict[str, float]:
     at_once = [causal.update(found, time_s) for time_s, found in frames]
     single_wrong = tracked_wrong = causal_wrong = costly = late = 0
     errors = []
+    oracle = _Track()
+    sightings: list[tuple[int, int, Any, bool]] = []  # (frame, vote number, pose, flipped)
     for entry, found, out, now in zip(truth, outputs, tracked, at_once, strict=True):
         plain, _ = match_detections(found, list(entry.tags))
         mine, _ = match_detections(out, list(entry.tags))
@@ -74,12 +79,25 @@ def run_sequence(folder: Path, smooth: float | None = None) -> dict[str, float]:
                 pose = m.detection.pose
                 turn = Rotation.from_matrix(m.truth.R.T @ pose.tag2cam.R).as_rotvec()
                 errors.append(np.concatenate([pose.tag2cam.t - m.truth.t, turn]))
+            pose_p = p.detection.pose if p.detection is not None else None
+            if pose_p is not None and pose_p.alternative is not None:
+                right = pose_p.alternative.tag2cam if p.flipped else pose_p.tag2cam
+                number = oracle.add((entry.frame or 0) / FPS, tilt(right), 1.0)
+                sightings.append((entry.frame or 0, number, pose_p, p.flipped))
             if (entry.frame or 0) >= WARMUP:
                 late += 1
                 single_wrong += p.flipped
                 tracked_wrong += m.flipped
                 causal_wrong += c.flipped
                 costly += m.flipped and m.flip_cost_deg > FLIP_COST_DEG
+    oracle_wrong = 0
+    for frame, number, pose, flipped in sightings:
+        expected = oracle.tilt_at(number, WINDOW, LAG_S)
+        assert pose.alternative is not None
+        pick_alternative = np.linalg.norm(tilt(pose.alternative.tag2cam) - expected) < (
+            np.linalg.norm(tilt(pose.tag2cam) - expected)
+        )
+        oracle_wrong += frame >= WARMUP and bool(pick_alternative) != flipped
     spread = np.std(np.array(errors), axis=0) if errors else np.full(6, np.nan)
     return {
         "sightings": float(sum(len(f) for f in outputs)),
@@ -88,6 +106,7 @@ def run_sequence(folder: Path, smooth: float | None = None) -> dict[str, float]:
         "tracked": tracked_wrong / max(late, 1),
         "costly": costly / max(late, 1),
         "at_once": causal_wrong / max(late, 1),
+        "oracle": oracle_wrong / max(late, 1),
         "jitter_mm": 1000 * float(np.sqrt(np.mean(spread[:3] ** 2))),
         "jitter_deg": float(np.degrees(np.sqrt(np.mean(spread[3:] ** 2)))),
         "track_over_detect": track_s / detect_s,
@@ -146,7 +165,8 @@ def main() -> None:
         runs += [("turn", 1), ("static", 1), ("reenter", 1)]
         print(
             f"{'sequence':12s} {'sightings':>9s} {'written':>7s} {'per frame':>10s} "
-            f"{'at once':>8s} {'tracked':>8s} {'costly':>7s} {'track/detect':>12s}"
+            f"{'at once':>8s} {'tracked':>8s} {'costly':>7s} {'oracle votes':>12s} "
+            f"{'track/detect':>12s}"
         )
         results = {}
         for kind, seed in runs:
@@ -157,7 +177,7 @@ def main() -> None:
                 f"{kind + ' ' + str(seed):12s} {r['sightings']:9.0f} {r['written']:7.0f} "
                 f"{100 * r['single']:9.2f}% {100 * r['at_once']:7.2f}% "
                 f"{100 * r['tracked']:7.2f}% {100 * r['costly']:6.2f}% "
-                f"{r['track_over_detect']:12.4f}"
+                f"{100 * r['oracle']:11.2f}% {r['track_over_detect']:12.4f}"
             )
         hard = [r for r in results.values() if r["single"] >= 0.10]
         if hard:
@@ -165,11 +185,13 @@ def main() -> None:
             pooled = np.mean([r["tracked"] for r in hard])
             pooled_now = np.mean([r["at_once"] for r in hard])
             pooled_costly = np.mean([r["costly"] for r in hard])
+            pooled_oracle = np.mean([r["oracle"] for r in hard])
             print(
                 f"sequences with per-frame wrong >= 10 %: {len(hard)}, per frame "
                 f"{100 * pooled_single:.2f} %, tracked at once (lag 0) {100 * pooled_now:.2f} %, "
                 f"tracked (lag {LAG_S:g} s) {100 * pooled:.2f} % (target <= 0.5 %), of which "
-                f"costing over {FLIP_COST_DEG:g} deg {100 * pooled_costly:.2f} %"
+                f"costing over {FLIP_COST_DEG:g} deg {100 * pooled_costly:.2f} %; the same curve "
+                f"fit given only right votes (oracle votes) {100 * pooled_oracle:.2f} %"
             )
         static = root / "static1"
         plain = results[("static", 1)]

@@ -16,13 +16,14 @@ from posekit.detect import Detector
 from posekit.detection import Detection
 from posekit.families import get_family
 from posekit.orientation import angle_between
-from posekit.pose import TagPose
+from posekit.pose import TagPose, corner_covariance_ideal
 from posekit.transform import Transform
 from posekit.validation import FloatArray
 
 __all__ = [
     "Match",
     "Summary",
+    "corner_chi2",
     "default_backend",
     "detector_for",
     "evaluate_scenes",
@@ -200,6 +201,31 @@ def sequence_jitter(matches: Sequence[Match]) -> dict[str, float]:
         "jitter_position_mm": float(np.median(position)) if position else float("nan"),
         "jitter_rotation_deg": float(np.median(rotation)) if rotation else float("nan"),
     }
+
+
+def corner_chi2(match: Match, camera: Camera) -> float:
+    """The corners' chi-square per degree of freedom against the truth under the covariance
+    posekit reports for them: ``e' S^-1 e / 8``, e the eight corner coordinates' errors and
+    S their covariance (:func:`posekit.pose.corner_covariance_ideal`), both in undistorted
+    pixels. About 1 on average where the covariance is honest (its median is then 0.918);
+    NaN for a tag not found or without a pose.
+
+    Parameters
+    ----------
+    match : Match
+    camera : Camera
+        The camera the detection's corners were taken with.
+
+    Returns
+    -------
+    float
+    """
+    det = match.detection
+    if det is None or det.pose is None:
+        return float("nan")
+    error = camera.undistort_points(det.corners) - camera.undistort_points(match.truth.corners)
+    e = error.reshape(8)
+    return float(e @ np.linalg.solve(corner_covariance_ideal(det, camera), e)) / 8.0
 
 
 def _flagged(match: Match) -> bool:

@@ -286,3 +286,26 @@ def test_eval_reports_the_jitter_of_a_sequence(tmp_path: Path) -> None:
     write_dataset(out=tmp_path / "scenes", preset="easy", scenes=2, seed=1)
     scenes = evaluate_dataset(folder=tmp_path / "scenes").backends["apriltag"]["overall"]
     assert "jitter_position_mm" not in scenes
+
+
+def test_corner_chi2_measures_corner_errors_against_their_covariance() -> None:
+    """Truth corners score 0; corners moved by a known offset score its Mahalanobis
+    distance under the detection's own covariance, per degree of freedom."""
+    from dataclasses import replace
+
+    import posekit
+    from data_synth.evaluate import Match, corner_chi2
+
+    spec = make_scene("standard", seed=4)
+    image, truths = render_scene(spec)
+    camera = spec.camera_model()
+    detected = posekit.Detector("tag36h11", camera=camera, tag_size=0.16).detect(image)
+    truth = next(t for t in truths if t.id == detected[0].id)
+    det = detected[0]
+    assert det.corner_covariance is not None
+    assert corner_chi2(Match(truth, replace(det, corners=truth.corners)), camera) == 0.0
+    shift = np.tile([0.01, -0.02], 4)
+    moved = replace(det, corners=truth.corners + shift.reshape(4, 2))
+    expected = shift @ np.linalg.solve(det.corner_covariance, shift) / 8
+    assert corner_chi2(Match(truth, moved), camera) == pytest.approx(expected, rel=1e-9)
+    assert np.isnan(corner_chi2(Match(truth, None), camera))
