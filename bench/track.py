@@ -67,7 +67,8 @@ def run_sequence(folder: Path, smooth: float | None = None) -> dict[str, float]:
     single_wrong = tracked_wrong = causal_wrong = costly = late = 0
     errors = []
     oracle = _Track()
-    sightings: list[tuple[int, int, Any, bool]] = []  # (frame, vote number, pose, flipped)
+    # (frame, vote number, the chosen and the other solution's tilts, flipped)
+    sightings: list[tuple[int, int, np.ndarray, np.ndarray, bool]] = []
     for entry, found, out, now in zip(truth, outputs, tracked, at_once, strict=True):
         plain, _ = match_detections(found, list(entry.tags))
         mine, _ = match_detections(out, list(entry.tags))
@@ -83,7 +84,8 @@ def run_sequence(folder: Path, smooth: float | None = None) -> dict[str, float]:
             if pose_p is not None and pose_p.alternative is not None:
                 right = pose_p.alternative.tag2cam if p.flipped else pose_p.tag2cam
                 number = oracle.add((entry.frame or 0) / FPS, tilt(right), 1.0)
-                sightings.append((entry.frame or 0, number, pose_p, p.flipped))
+                chosen, other = tilt(pose_p.tag2cam), tilt(pose_p.alternative.tag2cam)
+                sightings.append((entry.frame or 0, number, chosen, other, p.flipped))
             if (entry.frame or 0) >= WARMUP:
                 late += 1
                 single_wrong += p.flipped
@@ -91,13 +93,10 @@ def run_sequence(folder: Path, smooth: float | None = None) -> dict[str, float]:
                 causal_wrong += c.flipped
                 costly += m.flipped and m.flip_cost_deg > FLIP_COST_DEG
     oracle_wrong = 0
-    for frame, number, pose, flipped in sightings:
+    for frame, number, chosen, other, flipped in sightings:
         expected = oracle.tilt_at(number, WINDOW, LAG_S)
-        assert pose.alternative is not None
-        pick_alternative = np.linalg.norm(tilt(pose.alternative.tag2cam) - expected) < (
-            np.linalg.norm(tilt(pose.tag2cam) - expected)
-        )
-        oracle_wrong += frame >= WARMUP and bool(pick_alternative) != flipped
+        pick_other = np.linalg.norm(other - expected) < np.linalg.norm(chosen - expected)
+        oracle_wrong += frame >= WARMUP and bool(pick_other) != flipped
     spread = np.std(np.array(errors), axis=0) if errors else np.full(6, np.nan)
     return {
         "sightings": float(sum(len(f) for f in outputs)),
