@@ -12,7 +12,6 @@ integer coordinates (OpenCV's convention, ``docs/conventions.md``).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -21,7 +20,7 @@ import numpy.typing as npt
 from data_synth.spec import SceneSpec, TagSpec
 from posekit.camera import Camera
 from posekit.errors import InvalidInputError
-from posekit.families import get_family
+from posekit.families import get_family, printed_cells
 from posekit.orientation import Orientation
 
 __all__ = ["TagTruth", "marker_cells", "render_scene", "tag_corners_3d"]
@@ -61,28 +60,15 @@ class TagTruth:
         }
 
 
-@lru_cache(maxsize=4096)
-def _marker_cells_cached(family_name: str, marker_id: int) -> bytes:
-    family = get_family(family_name)
-    if family.opencv is None:
+def marker_cells(family_name: str, marker_id: int) -> npt.NDArray[np.bool_]:
+    """The tag as printed upright, one value per cell (True = white), quiet zone included
+    (``posekit.families.printed_cells``)."""
+    cells = printed_cells(family_name, marker_id)
+    if cells is None:
         raise InvalidInputError(
             f"Expected a family with OpenCV marker images to render, got {family_name!r}."
         )
-    dictionary = cv2.aruco.getPredefinedDictionary(family.opencv)
-    side = family.width_at_border
-    image = cv2.aruco.generateImageMarker(dictionary, marker_id, side, borderBits=1)
-    upright = np.rot90(image, k=family.opencv_turns)  # OpenCV's image -> the upright tag
-    pad = (family.total_width - family.width_at_border) // 2
-    cells = np.pad(upright > 127, pad, constant_values=True)
-    return bytes(np.packbits(cells.reshape(-1)))
-
-
-def marker_cells(family_name: str, marker_id: int) -> npt.NDArray[np.bool_]:
-    """The tag as printed upright, one value per cell (True = white), quiet zone included."""
-    family = get_family(family_name)
-    n = family.total_width
-    packed = np.frombuffer(_marker_cells_cached(family.name, int(marker_id)), dtype=np.uint8)
-    return np.unpackbits(packed)[: n * n].reshape(n, n).astype(bool)
+    return cells
 
 
 def tag_corners_3d(size: float) -> FloatArray:

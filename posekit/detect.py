@@ -7,13 +7,14 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
+import numpy.typing as npt
 
 from posekit.backends.apriltag import AprilTagBackend
 from posekit.backends.aruco import ArucoBackend
 from posekit.camera import Camera, check_hfov
 from posekit.detection import Backend, Detection
 from posekit.errors import InvalidInputError
-from posekit.families import Family, get_family
+from posekit.families import Family, get_family, printed_cells
 from posekit.image import GrayImage, to_gray
 from posekit.pose import estimate_pose
 from posekit.refine import refine_quads_many, straighten_corners
@@ -115,6 +116,7 @@ class Detector:
         self._fov_cameras: dict[tuple[int, int], Camera] = {}
         resolved = {family.name: family for family in map(get_family, families)}
         self.families = tuple(resolved)
+        self._families = resolved
         self._width_at_border = {name: family.width_at_border for name, family in resolved.items()}
         self.backend_name = backend
         self.camera = camera
@@ -249,6 +251,7 @@ class Detector:
                 [np.array([d.corners for d in ds]).reshape(-1, 4, 2) for ds in batch],
                 [[self._width_at_border[d.family] for d in ds] for ds in batch],
                 self.camera,
+                cells=[[self._printed(d.family, d.id) for d in ds] for ds in batch],
             )
             batch = [
                 [
@@ -263,6 +266,10 @@ class Detector:
             if self.backend_name == "apriltag" and camera is not None and camera.has_distortion:
                 batch = [_straightened(ds, camera) for ds in batch]
         return [self._posed(ds, f.camera) for ds, f in zip(batch, found, strict=True)]
+
+    def _printed(self, family: str, marker_id: int) -> npt.NDArray[np.bool_] | None:
+        """The decoded tag's printed cells, which the edge fit models (``printed_cells``)."""
+        return printed_cells(self._families[family], marker_id)
 
     def _posed(self, detections: list[Detection], camera: Camera | None) -> list[Detection]:
         out: list[Detection] = []

@@ -7,15 +7,17 @@ What ``tag_size`` means per family is written in ``docs/conventions.md``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 
 from posekit.errors import InvalidInputError, PosekitError
 
-__all__ = ["FAMILIES", "Family", "get_family", "opencv_dictionary"]
+__all__ = ["FAMILIES", "Family", "get_family", "opencv_dictionary", "printed_cells"]
 
 #: Suffixes of the files ``Family.from_dictionary_file`` reads (OpenCV's FileStorage formats).
 DICTIONARY_SUFFIXES = (".yml", ".yaml", ".json", ".xml")
@@ -246,3 +248,43 @@ def opencv_dictionary(family: Family) -> Any:
             f"Expected a family OpenCV decodes, got {family.name!r}; use backend='apriltag'."
         )
     return cv2.aruco.getPredefinedDictionary(family.opencv)
+
+
+def printed_cells(family: str | Family, marker_id: int) -> npt.NDArray[np.bool_] | None:
+    """The tag as printed upright, one value per cell (True = white), its quiet zone included:
+    ``(total_width, total_width)``, the first row the top one (posekit's corner 0 is its
+    top-left). None for the families whose images OpenCV does not draw (the AprilTag 3
+    layouts with a reversed border, tagCircle and tagStandard).
+
+    Parameters
+    ----------
+    family : str or Family
+    marker_id : int
+
+    Returns
+    -------
+    ndarray of bool or None
+    """
+    resolved = get_family(family)
+    if resolved.reversed_border or (resolved.opencv is None and resolved.dictionary is None):
+        return None
+    n = resolved.total_width
+    packed = np.frombuffer(_printed_cells_packed(resolved, int(marker_id)), dtype=np.uint8)
+    cells: npt.NDArray[np.bool_] = np.unpackbits(packed)[: n * n].reshape(n, n).astype(bool)
+    return cells
+
+
+@lru_cache(maxsize=4096)
+def _printed_cells_packed(family: Family, marker_id: int) -> bytes:
+    dictionary = opencv_dictionary(family)
+    if not 0 <= marker_id < len(dictionary.bytesList):
+        raise InvalidInputError(
+            f"Expected an id of {family.name} in 0..{len(dictionary.bytesList) - 1}, "
+            f"got {marker_id}."
+        )
+    side = family.width_at_border
+    image = cv2.aruco.generateImageMarker(dictionary, marker_id, side, borderBits=1)
+    upright = np.rot90(image, k=family.opencv_turns)  # OpenCV's image -> the upright tag
+    pad = (family.total_width - family.width_at_border) // 2
+    cells = np.pad(upright > 127, pad, constant_values=True)
+    return bytes(np.packbits(cells.reshape(-1)))

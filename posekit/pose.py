@@ -374,16 +374,19 @@ def corner_covariance_ideal(detection: Detection, camera: Camera) -> FloatArray:
     """The (8, 8) covariance of a detection's corners in undistorted (ideal) pixels.
 
     From ``Detection.corner_covariance`` (the edge fits), carried through the undistortion's
-    local Jacobian; without one, isotropic with the better IPPE solution's reprojection error
-    as sigma (at least ``UNREFINED_CORNER_SIGMA_PX``), and with lens distortion isotropic in
+    local Jacobian; without one, isotropic with sigma from the better IPPE solution's
+    reprojection error (sqrt(2) times the RMS distance: the pose takes 6 of the 8 degrees of
+    freedom; at least ``UNREFINED_CORNER_SIGMA_PX``), and with lens distortion isotropic in
     the image (that error over the lens's mean stretch at the corners) and carried through the
     Jacobian too: on fisheye room views the chi-square per degree of freedom of such corners
     against the truth fell from 2.9 to 1.6 (median), the fisheye map's error from 5.4 to 3.9 mm.
     """
     rms = 0.0
     if detection.corner_covariance is None and detection.pose is not None:
-        # The corners' own scatter: the better solution's error, whichever pose was chosen.
-        rms = min(s.reprojection_error for s in detection.pose.solutions)
+        # The corners' own scatter: the better solution's error, whichever pose was chosen,
+        # per coordinate over the 2 degrees of freedom the pose leaves of the 8 (the RMS
+        # distance over 4 corners is sqrt(RSS / 4); sigma^2 = RSS / 2).
+        rms = math.sqrt(2.0) * min(s.reprojection_error for s in detection.pose.solutions)
     if not camera.has_distortion:
         if detection.corner_covariance is None:
             return _isotropic_corner_covariance(rms)

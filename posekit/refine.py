@@ -3,14 +3,26 @@
 For every side of every tag, the pixels in a band around the detector's line are fitted, by
 damped Gauss-Newton on their own intensities (no interpolation), with the model
 
-    I(x) = A + B * Phi((n . x - rho) / s)
+    I(x) = A + B * (Phi(z) + w * Phi(-z - depth / s)) + C * Phi(z - reach / s),
+    z = (n . x - rho) / s
 
-(a straight step from level A to A + B, blurred by a Gaussian of width s, Phi the normal CDF).
-The corners are the intersections of neighbouring lines. The band is kept narrower than one
-cell of the tag, so it sees the border on one side and the quiet zone on the other, and it
-stops short of the corners, where the neighbouring side blurs in. With lens distortion the
-pixel coordinates are undistorted first, so the sides are straight where they are fitted.
-All sides of all tags in an image are fitted together, vectorised.
+a straight step from level A (the black border) to A + B (the white quiet zone), blurred by a
+Gaussian of width s (Phi the normal CDF); A and B vary linearly along the side. When the
+decoded tag's cells are known (``posekit.families.printed_cells``) the model also holds the
+steps its neighbours put in the band, which a small tag's band cannot avoid:
+
+- ``w``: where the data cell just inside the border is white (blurred along the side), the
+  step back up to white one border ``depth`` inside the line;
+- the quiet zone's outer edge ``reach`` out of the line, to a level ``C`` fitted per side
+  (0 where the paper stays white; the background, or a neighbouring tag, otherwise).
+
+Without them, white data cells pull a small tag's fitted sides inwards and a dark background
+outwards; with them the fit works down to cells of ``MIN_CELL_PX_KNOWN`` px (3.5 px
+otherwise). The corners are the intersections of neighbouring lines. The band is kept
+narrower than one cell of the tag, and it stops short of the corners, where the neighbouring
+side blurs in. With lens distortion the pixel coordinates are undistorted first, so the sides
+are straight where they are fitted. All sides of all tags in an image are fitted together,
+vectorised.
 
 Everything is in OpenCV's pixel convention (``docs/conventions.md``).
 """
@@ -24,6 +36,7 @@ from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
+from scipy.special import ndtr
 
 from posekit.camera import Camera, corners_jacobian
 from posekit.validation import FloatArray
@@ -43,8 +56,14 @@ _BLOCK = 64
 #: stop, the corners of the pipeline bench's 800 tags moved by 3e-7 px (median), 6.2e-4 px at
 #: most; at 3e-3 px a side stopping on its own is up to 3e-3 px off.
 _TOLERANCE_PX = 5e-4
-#: Smallest cell (pixels) whose sides are fitted: below it the band cannot avoid the data bits.
+#: Smallest cell (pixels) whose sides are fitted when the tag's cells are not known: below it
+#: the band cannot avoid the data bits.
 MIN_CELL_PX = 3.5
+#: The same for tags whose cells are known, so that the fit models the data cells and the
+#: quiet zone's edge. Below it a small inward bias remains (-0.01 to -0.02 px at 2-2.8 px cells
+#: on `far` renders) that costs the range more than the better corners gain: at 2.0 px the
+#: `crowded` preset's range p95 rose from 0.068 to 0.074 %.
+MIN_CELL_PX_KNOWN = 2.8
 #: Largest corner move accepted from a fit (pixels). The detectors are better than this, but
 #: at the rim of a fisheye image (straight lines in a curved image) only just.
 MAX_SHIFT_PX = 2.0
@@ -256,6 +275,14 @@ class _Pixels(NamedTuple):
     tau: Float32Array
     x: Float32Array  # about each band's mean point
     y: Float32Array
+    #: How white the data cell next to the border is at each pixel's place along the side
+    #: (0 to 1, blurred), and the border's depth there (ideal pixels): the inner step.
+    bits: Float32Array
+    depth: Float32Array
+    #: Where the step at the quiet zone's outer edge is modelled (1 or 0), and its distance
+    #: out of the line (ideal pixels): the outer step, to a level ``C`` fitted per side.
+    outer: Float32Array
+    reach: Float32Array
 
     def take(self, blocks: npt.NDArray[np.bool_]) -> _Pixels:
         return _Pixels(*(a[blocks] for a in self))
@@ -267,10 +294,24 @@ class _State(NamedTuple):
     residual: Float32Array
     z: Float32Array
     cdf: Float32Array
+    #: The same at the inner step (the white data cells one border depth inside the line).
+    u: Float32Array
+    cdf_u: Float32Array
+    v: Float32Array
+    cdf_v: Float32Array
     cost: FloatArray
 
     def take(self, blocks: npt.NDArray[np.bool_], edges: npt.NDArray[np.bool_]) -> _State:
-        return _State(self.residual[blocks], self.z[blocks], self.cdf[blocks], self.cost[edges])
+        return _State(
+            self.residual[blocks],
+            self.z[blocks],
+            self.cdf[blocks],
+            self.u[blocks],
+            self.cdf_u[blocks],
+            self.v[blocks],
+            self.cdf_v[blocks],
+            self.cost[edges],
+        )
 
 
 class _Fit(NamedTuple):
@@ -285,7 +326,8 @@ class _Fit(NamedTuple):
 
 
 #: Parameters of the edge model, in this order.
-_ALPHA, _RHO, _A0, _A1, _B0, _B1, _S = range(7)
+_ALPHA, _RHO, _A0, _A1, _B0, _B1, _S, _C = range(8)
+_N = 8
 #: Levenberg-Marquardt damping: start, floor, and the factor it moves by per step.
 _DAMPING_START = 1e-3
 _DAMPING_FLOOR = 1e-9
@@ -308,21 +350,31 @@ def _evaluate(
     first_block: npt.NDArray[np.intp],
     px: _Pixels,
 ) -> _State:
-    """The model ``A0 + A1 tau + (B0 + B1 tau) Phi((n . x - rho) / s)`` against the pixels."""
+    """The model against the pixels: ``A0 + A1 tau + (B0 + B1 tau) (Phi(z) + w Phi(u))`` with
+    ``z = (n . x - rho) / s`` and ``u = -z - depth / s`` (the step back to white where the
+    data cell inside the border, one border depth in, is white: ``w`` = ``px.bits``)."""
     pb = params[owner].astype(np.float32)
+    s = np.maximum(pb[:, _S : _S + 1], _F(1e-3))
     z = px.x * np.cos(pb[:, _ALPHA : _ALPHA + 1]) + px.y * np.sin(pb[:, _ALPHA : _ALPHA + 1])
     z -= pb[:, _RHO : _RHO + 1]
-    z /= np.maximum(pb[:, _S : _S + 1], _F(1e-3))
+    z /= s
     cdf = _gauss_cdf(z)
+    u = -z - px.depth / s
+    cdf_u = _gauss_cdf(u)
+    v = z - px.reach / s
+    cdf_v = _gauss_cdf(v)
+    step = cdf + px.bits * cdf_u
     residual = (
         px.values
         - pb[:, _A0 : _A0 + 1]
         - pb[:, _A1 : _A1 + 1] * px.tau
-        - (pb[:, _B0 : _B0 + 1] + pb[:, _B1 : _B1 + 1] * px.tau) * cdf
+        - (pb[:, _B0 : _B0 + 1] + pb[:, _B1 : _B1 + 1] * px.tau) * step
+        - pb[:, _C : _C + 1] * px.outer * cdf_v
     )
     residual *= px.mask
     squares = np.einsum("ij,ij->i", residual, residual, dtype=np.float64)
-    return _State(residual, z, cdf, np.add.reduceat(squares, first_block, axis=0))
+    cost = np.add.reduceat(squares, first_block, axis=0)
+    return _State(residual, z, cdf, u, cdf_u, v, cdf_v, cost)
 
 
 def _jacobian(
@@ -332,14 +384,28 @@ def _jacobian(
     rows of A0 and A1 (the mask and tau) are constant and already there."""
     pb = params[owner].astype(np.float32)
     alpha = pb[:, _ALPHA : _ALPHA + 1]
+    scale = (pb[:, _B0 : _B0 + 1] + pb[:, _B1 : _B1 + 1] * px.tau) * (px.mask / pb[:, _S : _S + 1])
     g = _gauss_pdf(state.z, state.cdf)
-    g *= pb[:, _B0 : _B0 + 1] + pb[:, _B1 : _B1 + 1] * px.tau
-    g *= px.mask / pb[:, _S : _S + 1]
-    np.multiply(g, px.y * np.cos(alpha) - px.x * np.sin(alpha), out=J[:, _ALPHA])
-    np.negative(g, out=J[:, _RHO])
-    np.multiply(state.cdf, px.mask, out=J[:, _B0])
+    g *= scale
+    g_u = _gauss_pdf(state.u, state.cdf_u)
+    g_u *= px.bits
+    g_u *= scale
+    g_v = _gauss_pdf(state.v, state.cdf_v)
+    g_v *= pb[:, _C : _C + 1] * px.outer * (px.mask / pb[:, _S : _S + 1])
+    net = g - g_u + g_v  # z and v move with the line, u against it
+    np.multiply(net, px.y * np.cos(alpha) - px.x * np.sin(alpha), out=J[:, _ALPHA])
+    np.negative(net, out=J[:, _RHO])
+    np.multiply(state.cdf_u, px.bits, out=J[:, _B0])
+    J[:, _B0] += state.cdf
+    J[:, _B0] *= px.mask
     np.multiply(px.tau, J[:, _B0], out=J[:, _B1])
-    np.multiply(J[:, _RHO], state.z, out=J[:, _S])
+    np.multiply(g, state.z, out=J[:, _S])
+    g_u *= state.u
+    J[:, _S] += g_u
+    g_v *= state.v
+    J[:, _S] += g_v
+    np.negative(J[:, _S], out=J[:, _S])
+    np.multiply(state.cdf_v, px.outer * px.mask, out=J[:, _C])
 
 
 def _gauss_newton(
@@ -352,16 +418,16 @@ def _gauss_newton(
     n_edges = len(params)
     owner, blocks, first_block = layout.owner, layout.blocks, layout.first_block
     state = _evaluate(params, owner, first_block, px)
-    J = np.empty((len(owner), 7, _BLOCK), np.float32)
+    J = np.empty((len(owner), _N, _BLOCK), np.float32)
     J[:, _A0] = px.mask
     J[:, _A1] = px.tau
     lam = np.full(n_edges, _DAMPING_START)
     done = np.zeros(n_edges, dtype=bool)
     active = np.arange(n_edges)  # the edges still in the arrays
     params_all, cost_all = params.copy(), state.cost.copy()
-    JtJ_all = np.full((n_edges, 7, 7), np.nan)
-    eye = np.eye(7)
-    diagonal = np.arange(7)
+    JtJ_all = np.full((n_edges, _N, _N), np.nan)
+    eye = np.eye(_N)
+    diagonal = np.arange(_N)
     for _ in range(_ITERATIONS):
         if done.sum() >= _COMPACT_SHARE * len(done):
             params_all[active], cost_all[active] = params, state.cost
@@ -376,10 +442,12 @@ def _gauss_newton(
         JtJ_blocks = np.matmul(J, np.ascontiguousarray(J.transpose(0, 2, 1)))
         Jtr_blocks = np.matmul(J, state.residual[:, :, None])
         JtJ = np.add.reduceat(
-            JtJ_blocks.reshape(len(owner), 49).astype(np.float64), first_block, axis=0
-        ).reshape(-1, 7, 7)
+            JtJ_blocks.reshape(len(owner), _N * _N).astype(np.float64), first_block, axis=0
+        ).reshape(-1, _N, _N)
+        # A side without an outer step has no C: a unit curvature keeps its system regular.
+        JtJ[:, _C, _C] += JtJ[:, _C, _C] == 0.0
         JtJ_all[active] = JtJ
-        Jtr = np.add.reduceat(Jtr_blocks.reshape(len(owner), 7).astype(np.float64), first_block, 0)
+        Jtr = np.add.reduceat(Jtr_blocks.reshape(len(owner), _N).astype(np.float64), first_block, 0)
         damped = JtJ + (lam[:, None] * JtJ[:, diagonal, diagonal] + _JITTER)[:, :, None] * eye
         try:
             step = np.linalg.solve(damped, Jtr[:, :, None])[:, :, 0]
@@ -399,6 +467,10 @@ def _gauss_newton(
                 np.where(take, tried.residual, state.residual),
                 np.where(take, tried.z, state.z),
                 np.where(take, tried.cdf, state.cdf),
+                np.where(take, tried.u, state.u),
+                np.where(take, tried.cdf_u, state.cdf_u),
+                np.where(take, tried.v, state.v),
+                np.where(take, tried.cdf_v, state.cdf_v),
                 np.where(better, tried.cost, state.cost),
             )
         lam = np.where(
@@ -446,7 +518,7 @@ def _line_covariance(
     """Covariance (E, 2, 2) of each line's (angle, rho) from the normal equations and the
     pixel residual variance; rho moved back from the band's mean point to the origin:
     d rho = d rho' + (dn/dalpha . origin) d alpha."""
-    variance = cost / np.maximum(counts - 7, 1)
+    variance = cost / np.maximum(counts - _N, 1)
     with np.errstate(all="ignore"):
         try:
             inverse = np.linalg.inv(JtJ)[:, :2, :2]
@@ -461,7 +533,16 @@ def _line_covariance(
     return result
 
 
-def _fit_edges(band: _Band, normal: FloatArray, rho: FloatArray, scale: FloatArray) -> _Fit:
+def _fit_edges(
+    band: _Band,
+    normal: FloatArray,
+    rho: FloatArray,
+    scale: FloatArray,
+    bits: FloatArray,
+    depth: FloatArray,
+    outer: FloatArray,
+    reach: FloatArray,
+) -> _Fit:
     """Batched fit of ``A(tau) + B(tau) Phi((n.x - rho) / s)`` to the pixels of E edges.
 
     Pixels come flat (``band.edge`` telling whose they are, sorted). The per-pixel work is in
@@ -482,7 +563,7 @@ def _fit_edges(band: _Band, normal: FloatArray, rho: FloatArray, scale: FloatArr
     signed = rel_x * normal[band.edge, 0] + rel_y * normal[band.edge, 1] - rho[band.edge]
     clearance = (_LEVEL_CLEARANCE_PX * scale)[band.edge]
     A, B, enough = _start(layout, band.values, band.edge, signed, clearance)
-    px = _Pixels(*layout.padded(band.values, band.tau, rel_x, rel_y))
+    px = _Pixels(*layout.padded(band.values, band.tau, rel_x, rel_y, bits, depth, outer, reach))
     # The band's reach from its mean point, for the stop test.
     extent = np.sqrt(
         np.maximum.reduceat((px.x * px.x + px.y * px.y).max(1), layout.first_block).astype(
@@ -490,7 +571,16 @@ def _fit_edges(band: _Band, normal: FloatArray, rho: FloatArray, scale: FloatArr
         )
     )
     zero = np.zeros(n_edges)
-    start = [np.arctan2(normal[:, 1], normal[:, 0]), rho, A, zero, B, zero, _BLUR_START_PX * scale]
+    start = [
+        np.arctan2(normal[:, 1], normal[:, 0]),
+        rho,
+        A,
+        zero,
+        B,
+        zero,
+        _BLUR_START_PX * scale,
+        zero,
+    ]
     params, cost, JtJ = _gauss_newton(np.stack(start, -1), layout, px, extent)
     n = np.stack([np.cos(params[:, _ALPHA]), np.sin(params[:, _ALPHA])], -1)
     rms = np.sqrt(cost / safe_counts)
@@ -627,6 +717,7 @@ def refine_quads_many(
     camera: Camera | None = None,
     *,
     max_shift: float = MAX_SHIFT_PX,
+    cells: Sequence[Sequence[npt.ArrayLike | None]] | None = None,
 ) -> list[list[EdgeFit]]:
     """:func:`refine_quads` for several images (one camera) in one fit, per image the same
     result: every side's fit runs on its own, so it does not depend on the others, but the
@@ -641,6 +732,12 @@ def refine_quads_many(
     sides = np.linalg.norm(np.roll(quads, -1, axis=1) - quads, axis=2)  # (T, 4), image px
     across = np.concatenate([np.asarray(c, dtype=np.float64).reshape(-1) for c in width_at_border])
     cell_px = sides.min(axis=1) / across
+    # The cells are modelled where the band cannot clear them (cells under MIN_CELL_PX);
+    # above, the plain step measured as well or better (range p95 on four presets).
+    printed = [
+        c if small else None
+        for c, small in zip(_printed_cells(cells, sizes), cell_px < MIN_CELL_PX, strict=True)
+    ]
     # Band and blur are chosen in image pixels; the fit runs in ideal ones. ``scale``: ideal
     # pixels per image pixel across each side (1 without distortion; 3 and more at the rim
     # of a fisheye image).
@@ -658,7 +755,10 @@ def refine_quads_many(
     inward = (normal * centre).sum(-1) - rho > 0
     normal = np.where(inward[:, None], -normal, normal)
     rho = np.where(inward, -rho, rho)
-    fit = _fit_edges(band, normal, rho, scale)
+    bits, depth, outer, reach, modelled = _known_steps(
+        band, ideal, printed, across, _BLUR_START_PX * scale
+    )
+    fit = _fit_edges(band, normal, rho, scale, bits, depth, outer, reach)
     blur = (fit.blur / scale).reshape(-1, 4)  # image pixels
     contrast = fit.contrast.reshape(-1, 4)
     n_fit = fit.normal.reshape(-1, 4, 2)
@@ -672,9 +772,8 @@ def refine_quads_many(
         J = corners_jacobian(use_camera.distort_points, ideal_corners)  # (T, 8, 8)
         corner_cov = J @ corner_cov @ J.transpose(0, 2, 1)
     shift = np.linalg.norm(refined - quads, axis=2).max(axis=1)
-    good = (
-        fit.ok.reshape(-1, 4).all(axis=1) & (cell_px >= MIN_CELL_PX) & finite & (shift <= max_shift)
-    )
+    smallest = np.where(modelled, MIN_CELL_PX_KNOWN, MIN_CELL_PX)
+    good = fit.ok.reshape(-1, 4).all(axis=1) & (cell_px >= smallest) & finite & (shift <= max_shift)
     fits = [
         EdgeFit(
             refined[i].copy() if good[i] else quads[i].copy(),
@@ -688,6 +787,120 @@ def refine_quads_many(
     ]
     bounds = itertools.accumulate(sizes, initial=0)
     return [fits[a:b] for a, b in itertools.pairwise(bounds)]
+
+
+def _printed_cells(
+    cells: Sequence[Sequence[npt.ArrayLike | None]] | None, sizes: Sequence[int]
+) -> list[npt.NDArray[np.bool_] | None]:
+    """One (n, n) array of the printed tag per tag (True = white, quiet zone included), or
+    None where the tag's cells are not known."""
+    total = int(sum(sizes))
+    if cells is None:
+        return [None] * total
+    flat = [None if c is None else np.asarray(c, dtype=bool) for per in cells for c in per]
+    if len(flat) != total or [len(per) for per in cells] != list(sizes):
+        raise ValueError(f"Expected cells for each of the {total} tags, got {len(flat)}.")
+    return flat
+
+
+def _inner_rows(printed: npt.NDArray[np.bool_], width: int) -> tuple[FloatArray, int]:
+    """The cells just inside the border along each side, from the side's first corner (4, W),
+    and the quiet zone's width in cells, of a printed tag (True = white)."""
+    quiet = (len(printed) - width) // 2
+    c = printed[quiet : quiet + width, quiet : quiet + width].astype(np.float64)
+    rows = np.stack([c[1, :], c[:, width - 2], c[width - 2, ::-1], c[::-1, 1]])
+    return rows, quiet
+
+
+def _known_steps(
+    band: _Band,
+    ideal: FloatArray,
+    printed: Sequence[npt.NDArray[np.bool_] | None],
+    across: FloatArray,
+    blur: FloatArray,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, npt.NDArray[np.bool_]]:
+    """What the printed cells put in each band pixel besides its own side's step:
+
+    - ``bits``: how white the data cell inside the border is at the pixel's place along the
+      side (blurred along it by ``blur``, ideal px, per edge); ``depth``: the border's depth
+      there (ideal px), where the step back to that white lies;
+    - ``outer`` (1 or 0) and ``reach``: whether the quiet zone's outer edge is modelled, and
+      its distance out of the line (ideal px);
+
+    the depths from each tag's homography (the detector's corners); and which tags are known.
+    """
+    T = len(ideal)
+    width = across.astype(np.intp)
+    rows = np.zeros((T, 4, int(width.max())))
+    quiet = np.zeros(T)
+    known = np.array([c is not None for c in printed])
+    for t, c in enumerate(printed):
+        if c is not None:
+            r, quiet[t] = _inner_rows(c, int(width[t]))
+            rows[t, :, : width[t]] = r
+    e = band.edge
+    tag, side = e // 4, e % 4
+    pos = 0.5 * (band.tau + 1.0)  # 0 at the side's first corner, 1 at its second
+    p = ideal.reshape(-1, 2)
+    q = np.roll(ideal, -1, axis=1).reshape(-1, 2)
+    length = np.linalg.norm(q - p, axis=1)
+    sigma = (blur / np.maximum(length, 1e-9))[e]
+    bits = np.zeros(len(e))
+    for j in range(rows.shape[2]):
+        lo, hi = j / across[tag], (j + 1) / across[tag]
+        bits += rows[tag, side, j] * (ndtr((pos - lo) / sigma) - ndtr((pos - hi) / sigma))
+    # The border's inner square (one cell in) and the quiet zone's outer one, through each
+    # tag's homography from the unit square.
+    unit = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    toward = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])  # inward, per corner
+    H = _homographies(ideal)
+    inner_sq = _apply(H, unit + toward / across[:, None, None])
+    outer_sq = _apply(H, unit - toward * (quiet / across)[:, None, None])
+    along = q - p
+    n_in = np.stack([-along[:, 1], along[:, 0]], -1) / np.maximum(length, 1e-12)[:, None]
+    centre = np.repeat(ideal.mean(axis=1), 4, axis=0)
+    n_in = np.where(((centre - p) * n_in).sum(-1)[:, None] < 0, -n_in, n_in)
+
+    def depth_along(square: FloatArray, frac: FloatArray) -> FloatArray:
+        a = square.reshape(-1, 2)
+        b = np.roll(square, -1, axis=1).reshape(-1, 2)
+        d0 = ((a - p) * n_in).sum(-1)[e]
+        d1 = ((b - p) * n_in).sum(-1)[e]
+        out: FloatArray = d0 + (d1 - d0) * frac
+        return out
+
+    c_e = 1.0 / across[tag]
+    depth = depth_along(inner_sq, np.clip((pos - c_e) / np.maximum(1.0 - 2.0 * c_e, 1e-9), 0, 1))
+    q_e = quiet[tag] * c_e
+    reach = -depth_along(outer_sq, np.clip((pos + q_e) / (1.0 + 2.0 * q_e), 0, 1))
+    outer = (known & (quiet > 0))[tag].astype(np.float64)
+    reach = np.where(outer > 0, reach, 1e3)
+    return bits, np.where(known[tag], depth, 1e3), outer, reach, known
+
+
+def _homographies(corners: FloatArray) -> FloatArray:
+    """(T, 3, 3): the maps from the unit square's corners (0, 0), (1, 0), (1, 1), (0, 1) to
+    each quad's four corners (T, 4, 2)."""
+    T = len(corners)
+    x = np.array([0.0, 1.0, 1.0, 0.0])
+    y = np.array([0.0, 0.0, 1.0, 1.0])
+    u, v = corners[..., 0], corners[..., 1]
+    A = np.zeros((T, 8, 8))
+    A[:, 0::2, 0], A[:, 0::2, 1], A[:, 0::2, 2] = x, y, 1.0
+    A[:, 1::2, 3], A[:, 1::2, 4], A[:, 1::2, 5] = x, y, 1.0
+    A[:, 0::2, 6], A[:, 0::2, 7] = -u * x, -u * y
+    A[:, 1::2, 6], A[:, 1::2, 7] = -v * x, -v * y
+    b = corners.reshape(T, 8)
+    h = np.linalg.solve(A, b[..., None])[..., 0]
+    out: FloatArray = np.concatenate([h, np.ones((T, 1))], axis=1).reshape(T, 3, 3)
+    return out
+
+
+def _apply(H: FloatArray, points: FloatArray) -> FloatArray:
+    """Points (T, K, 2) through homographies (T, 3, 3)."""
+    ph = np.concatenate([points, np.ones(points.shape[:-1] + (1,))], -1) @ H.transpose(0, 2, 1)
+    out: FloatArray = ph[..., :2] / ph[..., 2:]
+    return out
 
 
 def _corner_covariance(

@@ -487,16 +487,19 @@ def test_tags_the_fit_leaves_alone_lose_the_lens_curvature_bias(fisheye_room: tu
             radial /= np.linalg.norm(radial, axis=1, keepdims=True)
             for name, det in (("posekit", m.detection), ("library", lib.detection)):
                 outward[name] += list(((det.corners - m.truth.corners) * radial).sum(1))
-    assert len(outward["posekit"]) > 100
+    assert len(outward["posekit"]) >= 60  # 20 tags: the fit takes the rest (2.8 px cells and up)
     assert np.mean(outward["library"]) > 0.03
     assert abs(np.mean(outward["posekit"])) < 0.01
 
 
 def test_unrefined_corner_covariance_follows_the_lens(fisheye_room: tuple) -> None:
     """Corners without an edge fit get an isotropic covariance in the image, carried into
-    ideal pixels by the lens's Jacobian. Against the truth their chi-square per degree of
-    freedom has median 1.6 (2.9 when it was isotropic in ideal pixels, where the fisheye
-    rim stretches errors 2-3x)."""
+    ideal pixels by the lens's Jacobian, sigma sqrt(2) times the pose's RMS reprojection
+    distance (the pose takes 6 of the 8 degrees of freedom). Against the truth their
+    chi-square per degree of freedom has median 1.7 (2.6 with sigma the RMS distance itself;
+    2.9 when it was isotropic in ideal pixels, where the fisheye rim stretches errors 2-3x).
+    The fit takes cells down to 2.8 px for families whose cells it knows, so 20 tags of these
+    views are left unrefined, the smallest."""
     from data_synth.evaluate import match_detections
     from posekit.pose import corner_covariance_ideal
 
@@ -510,5 +513,77 @@ def test_unrefined_corner_covariance_follows_the_lens(fisheye_room: tuple) -> No
             error = model.undistort_points(det.corners) - model.undistort_points(m.truth.corners)
             error = error.reshape(8)
             chi2.append(float(error @ np.linalg.solve(corner_covariance_ideal(det, model), error)))
-    assert len(chi2) > 30
+    assert len(chi2) >= 15
     assert 0.6 < np.median(chi2) / 8.0 < 2.2
+
+
+@pytest.fixture(scope="module")
+def far_views() -> dict[str, list[tuple[list[TagTruth], list, list]]]:
+    """The `far` preset's 40 scenes (seed 0) on its textured background and on white paper
+    (``"flat"``):
+    the truth, posekit's defaults and the AprilTag library at decimation 1."""
+    import dataclasses
+
+    from data_synth.dataset import dataset_specs
+    from data_synth.evaluate import detector_for
+    from data_synth.render import render_scene
+
+    library = Detector(refine=False, decimate=1.0)
+    views: dict[str, list[tuple[list[TagTruth], list, list]]] = {}
+    for background in ("texture", "flat"):
+        views[background] = []
+        for spec in dataset_specs("far", 40, 0):
+            if background == "flat":  # white paper around the tags
+                spec = dataclasses.replace(spec, background="flat", background_gray=spec.white)
+            image, truths = render_scene(spec)
+            found = detector_for(truths, spec.camera_model()).detect(image)
+            views[background].append((truths, found, library.detect(image)))
+    return views
+
+
+def _cells_px(truth: TagTruth) -> float:
+    sides = np.linalg.norm(truth.corners - np.roll(truth.corners, 1, axis=0), axis=1)
+    return float(sides.min()) / posekit.get_family(truth.family).width_at_border
+
+
+def test_small_tags_are_fitted_with_their_cells_and_beat_the_library(far_views: dict) -> None:
+    """Tags with 2.8-3.5 px cells were left to the backend (the band cannot avoid the data
+    cells); with the decoded cells in the model they are fitted, and their corners beat the
+    AprilTag library's at decimation 1 (0.030 against 0.070 px, median, on these scenes)."""
+    from data_synth.evaluate import match_detections
+
+    ours, theirs, refined = [], [], []
+    for truths, found, library in far_views["texture"]:
+        mine, _ = match_detections(found, truths)
+        lib, _ = match_detections(library, truths)
+        for m, other in zip(mine, lib, strict=True):
+            if m.detection is None or other.detection is None or m.truth.visible_fraction < 1:
+                continue
+            if 2.8 <= _cells_px(m.truth) < 3.5:
+                refined.append(m.detection.refined)
+                ours.append(m.corner_error)
+                theirs.append(other.corner_error)
+    assert len(ours) >= 10
+    assert np.mean(refined) > 0.9
+    assert np.median(ours) < 0.6 * np.median(theirs)
+
+
+def test_white_data_cells_no_longer_pull_small_tags_sides_inward(far_views: dict) -> None:
+    """The band of a tag with cells under 3.5 px cannot clear the data cells or the quiet
+    zone's edge; modelled, they no longer bias it. On white paper the plain step put the
+    corners of 3.5-4.5 px tags 0.020 px outward on average (white data cells leaking into
+    the border's side of the band); with the cells modelled, 2.8-3.5 px tags' corners sit
+    0.003 px from the truth on average."""
+    from data_synth.evaluate import match_detections
+
+    outward = []
+    for truths, found, _library in far_views["flat"]:
+        for m in match_detections(found, truths)[0]:
+            if m.detection is None or not m.detection.refined or m.truth.visible_fraction < 1:
+                continue
+            if 2.8 <= _cells_px(m.truth) < 3.5:
+                t = m.truth.corners
+                out = (t - t.mean(0)) / np.linalg.norm(t - t.mean(0), axis=1, keepdims=True)
+                outward.append(float(((m.detection.corners - t) * out).sum(1).mean()))
+    assert len(outward) >= 10
+    assert abs(np.mean(outward)) < 0.007

@@ -115,3 +115,27 @@ def test_bad_dictionary_files_name_the_file(tmp_path: Path, text: str | None, me
     with pytest.raises(PosekitError, match=message) as caught:
         Family.from_dictionary_file(path)
     assert str(path) in str(caught.value)
+
+
+@pytest.mark.parametrize(
+    ("family", "backend"),
+    [("tag36h11", "apriltag"), ("tag16h5", "apriltag"), ("DICT_4X4_50", "aruco")],
+)
+def test_printed_cells_are_the_upright_tag_both_libraries_decode(family: str, backend: str) -> None:
+    """The cells the edge fit models: drawn 20 px per cell on white paper, the tag decodes as
+    its id with corner 0 on the drawing's top-left."""
+    cells = posekit.families.printed_cells(family, 7)
+    assert cells is not None
+    image = np.kron(cells, np.ones((20, 20))).astype(np.uint8) * 255
+    image = np.pad(image, 40, constant_values=255)
+    (found,) = posekit.Detector(family, backend=backend).detect(image)
+    assert found.id == 7
+    quiet = 20 * (len(cells) - posekit.get_family(family).width_at_border) // 2 + 40
+    assert np.abs(found.corners[0] - (quiet - 0.5)).max() < 0.5
+
+
+def test_printed_cells_are_none_where_opencv_draws_no_image() -> None:
+    assert posekit.families.printed_cells("tagStandard41h12", 0) is None
+    assert posekit.families.printed_cells("tagCircle21h7", 0) is None
+    with pytest.raises(posekit.InvalidInputError, match="Expected an id"):
+        posekit.families.printed_cells("DICT_4X4_50", 50)
