@@ -39,6 +39,7 @@ import numpy.typing as npt
 from scipy.special import ndtr
 
 from posekit.camera import Camera, corners_jacobian
+from posekit.errors import InvalidInputError
 from posekit.validation import FloatArray
 
 __all__ = ["EdgeFit", "refine_corners", "refine_quads", "refine_quads_many", "straighten_corners"]
@@ -721,7 +722,12 @@ def refine_quads_many(
 ) -> list[list[EdgeFit]]:
     """:func:`refine_quads` for several images (one camera) in one fit, per image the same
     result: every side's fit runs on its own, so it does not depend on the others, but the
-    fit's fixed cost is paid once."""
+    fit's fixed cost is paid once.
+
+    ``cells``, per image and per tag, is the decoded tag as printed (``printed_cells``: True
+    = white, quiet zone included) or None. Tags with cells under ``MIN_CELL_PX`` whose cells
+    are given are fitted with their data cells and quiet zone edge modelled, down to
+    ``MIN_CELL_PX_KNOWN`` (the module docstring); the others with the plain step."""
     quads_per_image = [np.asarray(c, dtype=np.float64).reshape(-1, 4, 2) for c in corners]
     sizes = [len(q) for q in quads_per_image]
     if sum(sizes) == 0:
@@ -799,7 +805,7 @@ def _printed_cells(
         return [None] * total
     flat = [None if c is None else np.asarray(c, dtype=bool) for per in cells for c in per]
     if len(flat) != total or [len(per) for per in cells] != list(sizes):
-        raise ValueError(f"Expected cells for each of the {total} tags, got {len(flat)}.")
+        raise InvalidInputError(f"Expected cells for each of the {total} tags, got {len(flat)}.")
     return flat
 
 
