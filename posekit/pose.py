@@ -363,11 +363,11 @@ def estimate_pose(detection: Detection, camera: Camera, tag_size: float) -> TagP
     )
 
 
-def _isotropic_corner_covariance(reprojection_error: float) -> FloatArray:
-    """Corners without a covariance of their own: isotropic, sigma the reprojection error
-    (at least ``UNREFINED_CORNER_SIGMA_PX``)."""
-    sigma = max(float(reprojection_error), UNREFINED_CORNER_SIGMA_PX)
-    return np.eye(8) * sigma**2
+def _isotropic_corner_covariance(sigma: float) -> FloatArray:
+    """Corners without a covariance of their own: isotropic, each coordinate's standard
+    deviation ``sigma`` px (at least ``UNREFINED_CORNER_SIGMA_PX``)."""
+    floored = max(float(sigma), UNREFINED_CORNER_SIGMA_PX)
+    return np.eye(8) * floored**2
 
 
 def corner_covariance_ideal(detection: Detection, camera: Camera) -> FloatArray:
@@ -381,22 +381,22 @@ def corner_covariance_ideal(detection: Detection, camera: Camera) -> FloatArray:
     Jacobian too: on fisheye room views the chi-square per degree of freedom of such corners
     against the truth fell from 2.9 to 1.6 (median), the fisheye map's error from 5.4 to 3.9 mm.
     """
-    rms = 0.0
+    sigma = 0.0
     if detection.corner_covariance is None and detection.pose is not None:
         # The corners' own scatter: the better solution's error, whichever pose was chosen,
         # per coordinate over the 2 degrees of freedom the pose leaves of the 8 (the RMS
         # distance over 4 corners is sqrt(RSS / 4); sigma^2 = RSS / 2).
-        rms = math.sqrt(2.0) * min(s.reprojection_error for s in detection.pose.solutions)
+        sigma = math.sqrt(2.0) * min(s.reprojection_error for s in detection.pose.solutions)
     if not camera.has_distortion:
         if detection.corner_covariance is None:
-            return _isotropic_corner_covariance(rms)
+            return _isotropic_corner_covariance(sigma)
         return np.asarray(detection.corner_covariance, dtype=np.float64)
     J = corners_jacobian(camera.undistort_points, detection.corners)
     if detection.corner_covariance is None:
         # Isotropic in the image, where the detector measured them; the error (in ideal
         # pixels) brought back by the lens's mean stretch at the corners.
         stretch = float(abs(np.linalg.det(J)) ** (1.0 / 8.0))
-        image_cov = _isotropic_corner_covariance(rms / max(stretch, 1e-12))
+        image_cov = _isotropic_corner_covariance(sigma / max(stretch, 1e-12))
     else:
         image_cov = np.asarray(detection.corner_covariance, dtype=np.float64)
     result: FloatArray = J @ image_cov @ J.T

@@ -276,7 +276,26 @@ class _Pixels(NamedTuple):
     tau: Float32Array
     x: Float32Array  # about each band's mean point
     y: Float32Array
-    #: How white the data cell next to the border is at each pixel's place along the side
+    #: The steps the tags' own cells put in the bands; None when no tag in the fit has them
+    #: modelled (the plain step, at the plain step's cost).
+    near: _Neighbours | None
+
+    def take(self, blocks: npt.NDArray[np.bool_]) -> _Pixels:
+        near = None if self.near is None else _Neighbours(*(a[blocks] for a in self.near))
+        return _Pixels(
+            self.mask[blocks],
+            self.values[blocks],
+            self.tau[blocks],
+            self.x[blocks],
+            self.y[blocks],
+            near,
+        )
+
+
+class _Neighbours(NamedTuple):
+    """Per padded pixel, the steps of the cells next to a side (module docstring)."""
+
+    #: How white the data cell next to the border is at the pixel's place along the side
     #: (0 to 1, blurred), and the border's depth there (ideal pixels): the inner step.
     bits: Float32Array
     depth: Float32Array
@@ -285,8 +304,15 @@ class _Pixels(NamedTuple):
     outer: Float32Array
     reach: Float32Array
 
-    def take(self, blocks: npt.NDArray[np.bool_]) -> _Pixels:
-        return _Pixels(*(a[blocks] for a in self))
+
+class _NearState(NamedTuple):
+    """The inner step's ``u`` and the outer step's ``v`` at the current parameters, with
+    their CDFs (module docstring)."""
+
+    u: Float32Array
+    cdf_u: Float32Array
+    v: Float32Array
+    cdf_v: Float32Array
 
 
 class _State(NamedTuple):
@@ -295,23 +321,13 @@ class _State(NamedTuple):
     residual: Float32Array
     z: Float32Array
     cdf: Float32Array
-    #: The same at the inner step (the white data cells one border depth inside the line).
-    u: Float32Array
-    cdf_u: Float32Array
-    v: Float32Array
-    cdf_v: Float32Array
     cost: FloatArray
+    near: _NearState | None
 
     def take(self, blocks: npt.NDArray[np.bool_], edges: npt.NDArray[np.bool_]) -> _State:
+        near = None if self.near is None else _NearState(*(a[blocks] for a in self.near))
         return _State(
-            self.residual[blocks],
-            self.z[blocks],
-            self.cdf[blocks],
-            self.u[blocks],
-            self.cdf_u[blocks],
-            self.v[blocks],
-            self.cdf_v[blocks],
-            self.cost[edges],
+            self.residual[blocks], self.z[blocks], self.cdf[blocks], self.cost[edges], near
         )
 
 
@@ -351,62 +367,69 @@ def _evaluate(
     first_block: npt.NDArray[np.intp],
     px: _Pixels,
 ) -> _State:
-    """The model against the pixels: ``A0 + A1 tau + (B0 + B1 tau) (Phi(z) + w Phi(u))`` with
-    ``z = (n . x - rho) / s`` and ``u = -z - depth / s`` (the step back to white where the
-    data cell inside the border, one border depth in, is white: ``w`` = ``px.bits``)."""
+    """The model against the pixels: ``A0 + A1 tau + (B0 + B1 tau) Phi(z)``, ``z = (n . x -
+    rho) / s``, plus, with ``px.near``, ``(B0 + B1 tau) w Phi(u) + C Phi(v)``: ``u = -z -
+    depth / s`` (the step back to white where the data cell inside the border is white, ``w``
+    = ``bits``) and ``v = z - reach / s`` (the quiet zone's outer edge, where ``outer``)."""
     pb = params[owner].astype(np.float32)
     s = np.maximum(pb[:, _S : _S + 1], _F(1e-3))
     z = px.x * np.cos(pb[:, _ALPHA : _ALPHA + 1]) + px.y * np.sin(pb[:, _ALPHA : _ALPHA + 1])
     z -= pb[:, _RHO : _RHO + 1]
     z /= s
     cdf = _gauss_cdf(z)
-    u = -z - px.depth / s
-    cdf_u = _gauss_cdf(u)
-    v = z - px.reach / s
-    cdf_v = _gauss_cdf(v)
-    step = cdf + px.bits * cdf_u
-    residual = (
-        px.values
-        - pb[:, _A0 : _A0 + 1]
-        - pb[:, _A1 : _A1 + 1] * px.tau
-        - (pb[:, _B0 : _B0 + 1] + pb[:, _B1 : _B1 + 1] * px.tau) * step
-        - pb[:, _C : _C + 1] * px.outer * cdf_v
-    )
+    step = pb[:, _B0 : _B0 + 1] + pb[:, _B1 : _B1 + 1] * px.tau
+    residual = px.values - pb[:, _A0 : _A0 + 1] - pb[:, _A1 : _A1 + 1] * px.tau
+    near = None
+    if px.near is None:
+        residual -= step * cdf
+    else:
+        u = -z - px.near.depth / s
+        v = z - px.near.reach / s
+        near = _NearState(u, _gauss_cdf(u), v, _gauss_cdf(v))
+        residual -= step * (cdf + px.near.bits * near.cdf_u)
+        residual -= pb[:, _C : _C + 1] * px.near.outer * near.cdf_v
     residual *= px.mask
     squares = np.einsum("ij,ij->i", residual, residual, dtype=np.float64)
-    cost = np.add.reduceat(squares, first_block, axis=0)
-    return _State(residual, z, cdf, u, cdf_u, v, cdf_v, cost)
+    return _State(residual, z, cdf, np.add.reduceat(squares, first_block, axis=0), near)
 
 
 def _jacobian(
     params: FloatArray, owner: npt.NDArray[np.intp], px: _Pixels, state: _State, J: Float32Array
 ) -> None:
-    """The model's derivatives by the 7 parameters, into ``J`` (n_blocks, 7, _BLOCK); the
-    rows of A0 and A1 (the mask and tau) are constant and already there."""
+    """The model's derivatives by the 8 parameters, into ``J`` (n_blocks, 8, _BLOCK); the
+    rows of A0 and A1 (the mask and tau) are constant and already there, and so is C's
+    (zero) without ``px.near``."""
     pb = params[owner].astype(np.float32)
     alpha = pb[:, _ALPHA : _ALPHA + 1]
-    scale = (pb[:, _B0 : _B0 + 1] + pb[:, _B1 : _B1 + 1] * px.tau) * (px.mask / pb[:, _S : _S + 1])
+    per_s = px.mask / pb[:, _S : _S + 1]
+    scale = (pb[:, _B0 : _B0 + 1] + pb[:, _B1 : _B1 + 1] * px.tau) * per_s
     g = _gauss_pdf(state.z, state.cdf)
     g *= scale
-    g_u = _gauss_pdf(state.u, state.cdf_u)
-    g_u *= px.bits
-    g_u *= scale
-    g_v = _gauss_pdf(state.v, state.cdf_v)
-    g_v *= pb[:, _C : _C + 1] * px.outer * (px.mask / pb[:, _S : _S + 1])
-    net = g - g_u + g_v  # z and v move with the line, u against it
+    if px.near is None or state.near is None:
+        net = g
+        np.multiply(state.cdf, px.mask, out=J[:, _B0])
+        np.multiply(net, state.z, out=J[:, _S])
+    else:
+        near, at = px.near, state.near
+        g_u = _gauss_pdf(at.u, at.cdf_u)
+        g_u *= near.bits
+        g_u *= scale
+        g_v = _gauss_pdf(at.v, at.cdf_v)
+        g_v *= pb[:, _C : _C + 1] * near.outer * per_s
+        net = g - g_u + g_v  # z and v move with the line, u against it
+        np.multiply(at.cdf_u, near.bits, out=J[:, _B0])
+        J[:, _B0] += state.cdf
+        J[:, _B0] *= px.mask
+        np.multiply(g, state.z, out=J[:, _S])
+        g_u *= at.u
+        J[:, _S] += g_u
+        g_v *= at.v
+        J[:, _S] += g_v
+        np.multiply(at.cdf_v, near.outer * px.mask, out=J[:, _C])
     np.multiply(net, px.y * np.cos(alpha) - px.x * np.sin(alpha), out=J[:, _ALPHA])
     np.negative(net, out=J[:, _RHO])
-    np.multiply(state.cdf_u, px.bits, out=J[:, _B0])
-    J[:, _B0] += state.cdf
-    J[:, _B0] *= px.mask
     np.multiply(px.tau, J[:, _B0], out=J[:, _B1])
-    np.multiply(g, state.z, out=J[:, _S])
-    g_u *= state.u
-    J[:, _S] += g_u
-    g_v *= state.v
-    J[:, _S] += g_v
     np.negative(J[:, _S], out=J[:, _S])
-    np.multiply(state.cdf_v, px.outer * px.mask, out=J[:, _C])
 
 
 def _gauss_newton(
@@ -422,6 +445,7 @@ def _gauss_newton(
     J = np.empty((len(owner), _N, _BLOCK), np.float32)
     J[:, _A0] = px.mask
     J[:, _A1] = px.tau
+    J[:, _C] = 0.0  # filled per iteration only where the outer step is modelled
     lam = np.full(n_edges, _DAMPING_START)
     done = np.zeros(n_edges, dtype=bool)
     active = np.arange(n_edges)  # the edges still in the arrays
@@ -464,15 +488,17 @@ def _gauss_newton(
         else:
             params = np.where(better[:, None], trial, params)
             take = better[owner][:, None]
+            near = None
+            if tried.near is not None and state.near is not None:
+                near = _NearState(
+                    *(np.where(take, a, b) for a, b in zip(tried.near, state.near, strict=True))
+                )
             state = _State(
                 np.where(take, tried.residual, state.residual),
                 np.where(take, tried.z, state.z),
                 np.where(take, tried.cdf, state.cdf),
-                np.where(take, tried.u, state.u),
-                np.where(take, tried.cdf_u, state.cdf_u),
-                np.where(take, tried.v, state.v),
-                np.where(take, tried.cdf_v, state.cdf_v),
                 np.where(better, tried.cost, state.cost),
+                near,
             )
         lam = np.where(
             better, np.maximum(lam / _DAMPING_FACTOR, _DAMPING_FLOOR), lam * _DAMPING_FACTOR
@@ -539,12 +565,11 @@ def _fit_edges(
     normal: FloatArray,
     rho: FloatArray,
     scale: FloatArray,
-    bits: FloatArray,
-    depth: FloatArray,
-    outer: FloatArray,
-    reach: FloatArray,
+    steps: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None,
 ) -> _Fit:
-    """Batched fit of ``A(tau) + B(tau) Phi((n.x - rho) / s)`` to the pixels of E edges.
+    """Batched fit of ``A(tau) + B(tau) Phi((n.x - rho) / s)`` to the pixels of E edges, with
+    the neighbouring cells' steps where ``steps`` (per pixel ``bits, depth, outer, reach``,
+    :func:`_known_steps`) holds them (the module docstring).
 
     Pixels come flat (``band.edge`` telling whose they are, sorted). The per-pixel work is in
     float32 (coordinates are taken about each band's mean point, so float32 resolves 1e-5 px);
@@ -564,7 +589,12 @@ def _fit_edges(
     signed = rel_x * normal[band.edge, 0] + rel_y * normal[band.edge, 1] - rho[band.edge]
     clearance = (_LEVEL_CLEARANCE_PX * scale)[band.edge]
     A, B, enough = _start(layout, band.values, band.edge, signed, clearance)
-    px = _Pixels(*layout.padded(band.values, band.tau, rel_x, rel_y, bits, depth, outer, reach))
+    near = None
+    if steps is not None:
+        _mask, bits, depth, outer, reach = layout.padded(*steps)
+        near = _Neighbours(bits, depth, outer, reach)
+    mask, values, tau, x, y = layout.padded(band.values, band.tau, rel_x, rel_y)
+    px = _Pixels(mask, values, tau, x, y, near)
     # The band's reach from its mean point, for the stop test.
     extent = np.sqrt(
         np.maximum.reduceat((px.x * px.x + px.y * px.y).max(1), layout.first_block).astype(
@@ -761,10 +791,8 @@ def refine_quads_many(
     inward = (normal * centre).sum(-1) - rho > 0
     normal = np.where(inward[:, None], -normal, normal)
     rho = np.where(inward, -rho, rho)
-    bits, depth, outer, reach, modelled = _known_steps(
-        band, ideal, printed, across, _BLUR_START_PX * scale
-    )
-    fit = _fit_edges(band, normal, rho, scale, bits, depth, outer, reach)
+    steps, modelled = _known_steps(band, ideal, normal, printed, across, _BLUR_START_PX * scale)
+    fit = _fit_edges(band, normal, rho, scale, steps)
     blur = (fit.blur / scale).reshape(-1, 4)  # image pixels
     contrast = fit.contrast.reshape(-1, 4)
     n_fit = fit.normal.reshape(-1, 4, 2)
@@ -821,11 +849,13 @@ def _inner_rows(printed: npt.NDArray[np.bool_], width: int) -> tuple[FloatArray,
 def _known_steps(
     band: _Band,
     ideal: FloatArray,
+    outward: FloatArray,
     printed: Sequence[npt.NDArray[np.bool_] | None],
     across: FloatArray,
     blur: FloatArray,
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, npt.NDArray[np.bool_]]:
-    """What the printed cells put in each band pixel besides its own side's step:
+) -> tuple[tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None, npt.NDArray[np.bool_]]:
+    """What the printed cells put in each band pixel besides its own side's step, for the
+    sides of tags (``ideal`` (T, 4, 2), ``outward`` their unit normals (4 T, 2)):
 
     - ``bits``: how white the data cell inside the border is at the pixel's place along the
       side (blurred along it by ``blur``, ideal px, per edge); ``depth``: the border's depth
@@ -833,13 +863,16 @@ def _known_steps(
     - ``outer`` (1 or 0) and ``reach``: whether the quiet zone's outer edge is modelled, and
       its distance out of the line (ideal px);
 
-    the depths from each tag's homography (the detector's corners); and which tags are known.
+    the depths from each tag's homography (the detector's corners); None where no tag's cells
+    are known. Also which tags are known.
     """
     T = len(ideal)
+    known = np.array([c is not None for c in printed])
+    if not known.any():
+        return None, known
     width = across.astype(np.intp)
     rows = np.zeros((T, 4, int(width.max())))
     quiet = np.zeros(T)
-    known = np.array([c is not None for c in printed])
     for t, c in enumerate(printed):
         if c is not None:
             r, quiet[t] = _inner_rows(c, int(width[t]))
@@ -862,10 +895,7 @@ def _known_steps(
     H = _homographies(ideal)
     inner_sq = _apply(H, unit + toward / across[:, None, None])
     outer_sq = _apply(H, unit - toward * (quiet / across)[:, None, None])
-    along = q - p
-    n_in = np.stack([-along[:, 1], along[:, 0]], -1) / np.maximum(length, 1e-12)[:, None]
-    centre = np.repeat(ideal.mean(axis=1), 4, axis=0)
-    n_in = np.where(((centre - p) * n_in).sum(-1)[:, None] < 0, -n_in, n_in)
+    n_in = -outward
 
     def depth_along(square: FloatArray, frac: FloatArray) -> FloatArray:
         a = square.reshape(-1, 2)
@@ -881,7 +911,7 @@ def _known_steps(
     reach = -depth_along(outer_sq, np.clip((pos + q_e) / (1.0 + 2.0 * q_e), 0, 1))
     outer = (known & (quiet > 0))[tag].astype(np.float64)
     reach = np.where(outer > 0, reach, 1e3)
-    return bits, np.where(known[tag], depth, 1e3), outer, reach, known
+    return (bits, np.where(known[tag], depth, 1e3), outer, reach), known
 
 
 def _homographies(corners: FloatArray) -> FloatArray:
