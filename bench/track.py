@@ -11,7 +11,8 @@ Run: ``.venv/bin/python bench/track.py [--frames 300] [--seeds 11 12 13] [--pass
    wrong in >= 10 % of frames, tracked <= 0.5 %. Beside them, ``oracle votes``: the tracker's
    own curve fit (``window`` back, ``LAG_S`` ahead) given every sighting's vote with the
    side taken from the truth, equal weights: the wrong rate of choosing by the curve when no
-   vote is wrong, a floor for any tracker that decides by a tilt curve fitted in time.
+   vote is wrong, a floor for any tracker that decides by a tilt curve fitted in time; and
+   ``unflagged``, the per-frame flips whose pose is not flagged ``ambiguous`` (target 0).
 2. **Smoothing.** The static tag's rotation and position jitter (the frame-to-frame spread of
    the errors after the first smoothing window), tracked and with ``smooth=1.5``. Target: the
    rotation jitter falls >= 3x.
@@ -64,7 +65,7 @@ def run_sequence(folder: Path, smooth: float | None = None) -> dict[str, float]:
     track_s = time.perf_counter() - start
     causal = Tracker(smooth=smooth)
     at_once = [causal.update(found, time_s) for time_s, found in frames]
-    single_wrong = tracked_wrong = causal_wrong = costly = late = 0
+    single_wrong = tracked_wrong = causal_wrong = costly = late = unflagged = 0
     errors = []
     oracle = _Track()
     # (frame, vote number, the chosen and the other solution's tilts, flipped)
@@ -81,6 +82,7 @@ def run_sequence(folder: Path, smooth: float | None = None) -> dict[str, float]:
                 turn = Rotation.from_matrix(m.truth.R.T @ pose.tag2cam.R).as_rotvec()
                 errors.append(np.concatenate([pose.tag2cam.t - m.truth.t, turn]))
             pose_p = p.detection.pose if p.detection is not None else None
+            unflagged += p.flipped and pose_p is not None and not pose_p.ambiguous
             if pose_p is not None and pose_p.alternative is not None:
                 right = pose_p.alternative.tag2cam if p.flipped else pose_p.tag2cam
                 number = oracle.add((entry.frame or 0) / FPS, tilt(right), 1.0)
@@ -106,6 +108,7 @@ def run_sequence(folder: Path, smooth: float | None = None) -> dict[str, float]:
         "costly": costly / max(late, 1),
         "at_once": causal_wrong / max(late, 1),
         "oracle": oracle_wrong / max(late, 1),
+        "unflagged": float(unflagged),
         "jitter_mm": 1000 * float(np.sqrt(np.mean(spread[:3] ** 2))),
         "jitter_deg": float(np.degrees(np.sqrt(np.mean(spread[3:] ** 2)))),
         "track_over_detect": track_s / detect_s,
@@ -165,7 +168,7 @@ def main() -> None:
         print(
             f"{'sequence':12s} {'sightings':>9s} {'written':>7s} {'per frame':>10s} "
             f"{'at once':>8s} {'tracked':>8s} {'costly':>7s} {'oracle votes':>12s} "
-            f"{'track/detect':>12s}"
+            f"{'track/detect':>12s} {'unflagged':>9s}"
         )
         results = {}
         for kind, seed in runs:
@@ -176,7 +179,8 @@ def main() -> None:
                 f"{kind + ' ' + str(seed):12s} {r['sightings']:9.0f} {r['written']:7.0f} "
                 f"{100 * r['single']:9.2f}% {100 * r['at_once']:7.2f}% "
                 f"{100 * r['tracked']:7.2f}% {100 * r['costly']:6.2f}% "
-                f"{100 * r['oracle']:11.2f}% {r['track_over_detect']:12.4f}"
+                f"{100 * r['oracle']:11.2f}% {r['track_over_detect']:12.4f} "
+                f"{r['unflagged']:9.0f}"
             )
         hard = [r for r in results.values() if r["single"] >= 0.10]
         if hard:

@@ -8,19 +8,24 @@ near-frontal tag that choice is wrong in 10-20 % of frames, because the corners 
 biases shared by neighbouring frames. The tracker pools the evidence of the tag's recent
 sightings instead:
 
-- every sighting votes for the tilt of its better solution, weighted by its evidence (the
-  alternative's excess chi-square over the chosen pose's at the corners' sigma, clipped to
-  ``EVIDENCE_CLIP``): a sighting whose two solutions explain the corners equally well hardly
-  counts;
+- every sighting first votes for the tilt of its better solution, weighted by its evidence
+  (the alternative's excess chi-square over the chosen pose's at the corners' sigma, clipped
+  to ``EVIDENCE_CLIP``): a sighting whose two solutions explain the corners equally well
+  hardly counts;
 - a curve in time is fitted to the votes of the last ``window`` sightings, and of the later
   ones within ``lag_s`` where the frame is held for them (weighted least squares: a parabola
   where votes lie on both sides of the frame, else a straight line), so that a tag turning
   through frontal, whose tilt passes through zero and changes sign, is followed rather than
   averaged away;
+- then, ``REVOTE_PASSES`` times, every sighting short of decisive evidence (``EVIDENCE_CLIP``)
+  votes again for whichever of its two tilts is nearer the curve, and the curve is fitted
+  again to these votes with equal weights: the evidence only starts the fit, the shape of the
+  tag's motion decides it;
 - the written solution is the one whose tilt is nearer the curve at the frame's time.
 
-A run of frames whose corners favour the wrong solution is outvoted by the sightings around it
-as long as their evidence outweighs it; no state but the window is kept, so a wrong choice
+A run of frames whose corners favour the wrong solution is biased together (their evidence
+is as strong as their neighbours'), so it is the curve through the sightings around it, not
+the run's own evidence, that outvotes it; no state but the window is kept, so a wrong choice
 cannot lock in. Every sighting is kept, whatever its ambiguity, and its ``resolved_by``
 becomes ``"track"``. A tag unseen for longer than ``max_gap_s`` starts a new track when it
 comes back. With ``smooth`` (seconds), the written pose is a constant-velocity fit to the
@@ -50,6 +55,7 @@ __all__ = [
     "EVIDENCE_CLIP",
     "EVIDENCE_FLOOR",
     "LAG_S",
+    "REVOTE_PASSES",
     "WINDOW",
     "Resolved",
     "Tracker",
@@ -72,6 +78,11 @@ WINDOW = 40
 LAG_S = 1.5
 #: Votes needed on each side of a frame for the fit to be a parabola rather than a line.
 BRACKET = 5
+#: Times the sightings vote again for their tilt nearer the fitted curve (0: the evidence
+#: alone decides). Measured on the detections of 5 rendered drift sequences (seeds 11-15 as
+#: bench/track.py renders them; lag 1.5 s): wrong after frame 10 1.17 % with none, 0.41 %
+#: with 1, 0.34 % with 3 or 5.
+REVOTE_PASSES = 3
 
 
 def tilt(tag2cam: Transform) -> FloatArray:
@@ -86,28 +97,37 @@ def tilt(tag2cam: Transform) -> FloatArray:
 
 @dataclass
 class _Track:
-    """A tag's sightings: for each, its time, the tilt its better solution votes for and the
-    vote's weight (numbered from ``first``, the oldest kept); and the written poses (time,
-    tag2cam) for ``smooth``."""
+    """A tag's sightings: for each, its time, the tilt its better solution votes for, the
+    other solution's tilt (the same where the vote is fixed) and the vote's weight, numbered
+    from ``first``, the oldest kept; and the written poses (time, tag2cam) for ``smooth``."""
 
     times: list[float] = field(default_factory=list)
     votes: list[FloatArray] = field(default_factory=list)
+    others: list[FloatArray] = field(default_factory=list)
     weights: list[float] = field(default_factory=list)
     first: int = 0
     written: deque[tuple[float, Transform]] = field(default_factory=deque)
 
-    def add(self, time_s: float, vote: FloatArray, weight: float) -> int:
-        """Add a vote; return its number."""
+    def add(
+        self, time_s: float, vote: FloatArray, weight: float, other: FloatArray | None = None
+    ) -> int:
+        """Add a vote, and the tilt it may change to (none: the vote is fixed); return its
+        number. A vote of weight :data:`EVIDENCE_CLIP` or more is fixed too."""
         self.times.append(time_s)
         self.votes.append(vote)
+        self.others.append(vote if other is None or weight >= EVIDENCE_CLIP else other)
         self.weights.append(weight)
         return self.first + len(self.times) - 1
 
-    def tilt_at(self, number: int, window: int, lag_s: float) -> FloatArray:
+    def tilt_at(
+        self, number: int, window: int, lag_s: float, passes: int = REVOTE_PASSES
+    ) -> FloatArray:
         """The tilt the votes give at vote ``number``'s time: a weighted fit in time to the
         ``window`` votes up to it and to the later ones within ``lag_s``; a parabola where
         :data:`BRACKET` votes lie on each side, else a straight line (the weighted mean with
-        fewer than 3 votes, or all at one time)."""
+        fewer than 3 votes, or all at one time). Then ``passes`` times, each vote moves to
+        whichever of its two tilts is nearer the curve and the curve is fitted again to the
+        votes with equal weights."""
         at = number - self.first
         time_s = self.times[at]
         stop = at + 1
@@ -124,12 +144,27 @@ class _Track:
         # more safely past the newest vote.
         later = stop - at - 1
         degree = 2 if later >= BRACKET and at - begin >= BRACKET else 1
-        return _fit_at_zero(times, votes, weights, degree)
+        design = np.column_stack([times**k for k in range(degree + 1)])
+        coef = _weighted_lstsq(design, votes, weights)
+        if passes:
+            others = np.array(self.others[begin:stop])
+            both = np.stack([votes, others])
+            equal = np.ones(len(times))
+            for _ in range(passes):
+                curve = design @ coef
+                nearer = np.linalg.norm(others - curve, axis=1) < np.linalg.norm(
+                    votes - curve, axis=1
+                )
+                coef = _weighted_lstsq(
+                    design, both[nearer.astype(int), np.arange(len(times))], equal
+                )
+        at_zero: FloatArray = coef[0]
+        return at_zero
 
     def forget_before(self, number: int) -> None:
         """Drop the votes numbered below ``number``."""
         drop = max(0, min(number - self.first, len(self.times)))
-        del self.times[:drop], self.votes[:drop], self.weights[:drop]
+        del self.times[:drop], self.votes[:drop], self.others[:drop], self.weights[:drop]
         self.first += drop
 
 
@@ -306,8 +341,11 @@ class Tracker:
                 number = track.add(time_s, tilt(pose.tag2cam), EVIDENCE_CLIP)
             else:
                 evidence = _evidence(det)
-                better = pose.alternative.tag2cam if evidence < 0 else pose.tag2cam
-                number = track.add(time_s, tilt(better), max(abs(evidence), EVIDENCE_FLOOR))
+                better, worse = pose.tag2cam, pose.alternative.tag2cam
+                if evidence < 0:
+                    better, worse = worse, better
+                weight = max(abs(evidence), EVIDENCE_FLOOR)
+                number = track.add(time_s, tilt(better), weight, tilt(worse))
             votes.append((track, number))
         self._pending.append(_Pending(time_s, list(detections), item, votes))
 
@@ -390,15 +428,22 @@ def _evidence(det: Detection) -> float:
     return float(np.clip(excess / sigma**2, -EVIDENCE_CLIP, EVIDENCE_CLIP))
 
 
+def _weighted_lstsq(design: FloatArray, values: FloatArray, weights: FloatArray) -> FloatArray:
+    """The weighted least-squares coefficients (P, k) of ``design`` (N, P) for ``values``
+    (N, k)."""
+    root = np.sqrt(weights)[:, None]
+    coef, *_ = np.linalg.lstsq(design * root, values * root, rcond=None)
+    result: FloatArray = coef.astype(np.float64, copy=False)
+    return result
+
+
 def _fit_at_zero(
     times: FloatArray, values: FloatArray, weights: FloatArray, degree: int = 1
 ) -> FloatArray:
     """A weighted least-squares polynomial in time (a straight line by default) through
     ``values`` (N, k) at ``times`` (N,), evaluated at time 0."""
-    root = np.sqrt(weights)[:, None]
-    design = np.column_stack([times**k for k in range(degree + 1)]) * root
-    coef, *_ = np.linalg.lstsq(design, values * root, rcond=None)
-    at: FloatArray = coef[0]
+    design = np.column_stack([times**k for k in range(degree + 1)])
+    at: FloatArray = _weighted_lstsq(design, values, weights)[0]
     return at
 
 

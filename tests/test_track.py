@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -135,6 +136,42 @@ def test_a_held_frame_is_resolved_with_later_sightings(drift) -> None:
     for found, entry in zip(outputs[:30], truth[:30], strict=True):
         (frame,) = later.push(found, entry.frame / FPS)
         assert _rotations([frame.detections]) == _rotations([now.update(found, entry.frame / FPS)])
+
+
+def _favouring_the_wrong_side(det: posekit.Detection, entry: Any) -> posekit.Detection:
+    """The detection as a run of biased corners gives it: the flipped solution written, with
+    the lower of the two reprojection errors (the evidence of the frame, turned round)."""
+    (match,) = match_detections([det], list(entry.tags))[0]
+    pose = pose_of(det)
+    if not match.flipped:
+        pose = pose.choose(True, "single")
+        pose = replace(pose, solutions=pose.solutions[::-1])  # IPPE's best first too
+    assert pose.alternative is not None
+    low, high = sorted([pose.reprojection_error, pose.alternative.reprojection_error])
+    worse = replace(pose.alternative, reprojection_error=high)
+    return replace(det, pose=replace(pose, reprojection_error=low, alternative=worse))
+
+
+def test_a_run_of_frames_favouring_the_wrong_side_is_outvoted_by_the_motion(drift) -> None:
+    # 40 frames (1.3 s) whose corners favour the flipped solution, each as strongly as the
+    # frame's own corners favoured its better one: the run's evidence outweighs its
+    # neighbours', and the evidence-weighted curve alone followed the run (16 of the 40
+    # tracked wrong). The sightings voting again for their tilt nearer the curve let the
+    # motion of the tag around the run decide.
+    _folder, truth, outputs = drift
+    run = range(50, 90)
+    biased = [
+        [_favouring_the_wrong_side(d, e) for d in found] if e.frame in run else found
+        for found, e in zip(outputs, truth, strict=True)
+    ]
+    in_run = [(e, f) for e, f in zip(truth, biased, strict=True) if e.frame in run]
+    assert _wrong([e for e, _f in in_run], [f for _e, f in in_run], start=0) == len(run)
+    tracked = track_sequence(
+        [(e.frame / FPS, f) for f, e in zip(biased, truth, strict=True)], lag_s=LAG_S
+    )
+    tracked_run = [t for t, e in zip(tracked, truth, strict=True) if e.frame in run]
+    assert _wrong([e for e, _f in in_run], tracked_run, start=0) <= 3
+    assert _wrong(truth, tracked) <= 5
 
 
 def test_a_camera_solved_from_one_layout_tag_follows_the_track(drift, tmp_path: Path) -> None:
