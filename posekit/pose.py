@@ -363,6 +363,15 @@ def estimate_pose(detection: Detection, camera: Camera, tag_size: float) -> TagP
     )
 
 
+def _scatter_sigma(pose: TagPose) -> float:
+    """One corner coordinate's sigma from the corners' own scatter about the pose: the better
+    IPPE solution's error, whichever pose was chosen, per coordinate over the 2 degrees of
+    freedom the pose leaves of the 8 (the RMS distance over 4 corners is sqrt(RSS / 4), so
+    sigma^2 = RSS / 2)."""
+    errors = [s.reprojection_error for s in pose.solutions] or [pose.reprojection_error]
+    return math.sqrt(2.0) * min(errors)
+
+
 def _isotropic_corner_covariance(sigma: float) -> FloatArray:
     """Corners without a covariance of their own: isotropic, each coordinate's standard
     deviation ``sigma`` px (at least ``UNREFINED_CORNER_SIGMA_PX``)."""
@@ -383,10 +392,7 @@ def corner_covariance_ideal(detection: Detection, camera: Camera) -> FloatArray:
     """
     sigma = 0.0
     if detection.corner_covariance is None and detection.pose is not None:
-        # The corners' own scatter: the better solution's error, whichever pose was chosen,
-        # per coordinate over the 2 degrees of freedom the pose leaves of the 8 (the RMS
-        # distance over 4 corners is sqrt(RSS / 4); sigma^2 = RSS / 2).
-        sigma = math.sqrt(2.0) * min(s.reprojection_error for s in detection.pose.solutions)
+        sigma = _scatter_sigma(detection.pose)
     if not camera.has_distortion:
         if detection.corner_covariance is None:
             return _isotropic_corner_covariance(sigma)
@@ -412,8 +418,9 @@ def pose_covariance(
     ``A (J' S J) A``, ``A = (J'J)^-1``, J the corners' Jacobian in (rvec, t), S the corners'
     covariance in undistorted pixels: ``corner_covariance`` if given, else that of the
     detection (:func:`corner_covariance_ideal`); a bare TagPose without one takes isotropic
-    corners with its reprojection error as sigma. Its lower-right 3x3 is the covariance of
-    the tag centre in the camera frame (m^2), long along the line of sight.
+    corners with the sigma an unrefined detection's get (sqrt(2) x the better solution's RMS
+    reprojection distance, at least ``UNREFINED_CORNER_SIGMA_PX``). Its lower-right 3x3 is the
+    covariance of the tag centre in the camera frame (m^2), long along the line of sight.
 
     Raises
     ------
@@ -423,7 +430,7 @@ def pose_covariance(
     if isinstance(detection, TagPose):
         pose = detection
         if corner_covariance is None:
-            corner_covariance = _isotropic_corner_covariance(detection.reprojection_error)
+            corner_covariance = _isotropic_corner_covariance(_scatter_sigma(detection))
     else:
         if detection.pose is None:
             raise InvalidInputError(

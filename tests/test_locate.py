@@ -16,6 +16,7 @@ from data_synth.render import render_scene
 from data_synth.spec import SceneSpec, TagSpec, as_mat3, as_vec3
 from posekit import Layout, LayoutError, Transform, body_orientation, locate_camera
 from posekit.orientation import angle_between
+from posekit.pose import UNREFINED_CORNER_SIGMA_PX, pose_covariance
 from tests.conftest import CAM2WORLD, CAMERA, ON_BODY, board, body_scene, pose_of, render_layout
 
 
@@ -366,6 +367,23 @@ def test_body_shape_makes_orientation_from_positions_beat_each_tag() -> None:
     best_tag = np.median(per_tag, axis=0).min()
     assert np.median(shaped) < best_tag
     assert np.median(shaped) < 0.5 * np.median(plain)
+
+
+def test_a_bare_pose_gets_the_corner_sigma_its_detection_would() -> None:
+    """Without corner covariances, a TagPose on its own and its detection give the same pose
+    covariance: both take sqrt(2) x the better solution's RMS reprojection distance as the
+    corners' sigma (the pose takes 6 of their 8 degrees of freedom)."""
+    _, dets, camera = body_scene((20.0, 25.0, 10.0), 4)
+    rng = np.random.default_rng(0)
+    noisy = replace(dets[0], corners=dets[0].corners + rng.normal(0, 0.3, (4, 2)))
+    unrefined = replace(noisy, corner_covariance=None, refined=False)
+    pose = posekit.estimate_pose(unrefined, camera, 0.16)
+    sigma = np.sqrt(2.0) * min(s.reprojection_error for s in pose.solutions)
+    assert sigma > 2 * UNREFINED_CORNER_SIGMA_PX  # the floor does not decide
+    from_detection = pose_covariance(unrefined.with_pose(pose), camera)
+    np.testing.assert_allclose(pose_covariance(pose, camera), from_detection, rtol=1e-12)
+    expected = pose_covariance(pose, camera, np.eye(8) * sigma**2)
+    np.testing.assert_allclose(from_detection, expected, rtol=1e-12)
 
 
 def test_body_shape_needs_a_camera_and_its_points() -> None:
