@@ -219,10 +219,14 @@ def _batch(
     every: int,
     recursive: bool,
     annotate_dir: Path | None = None,
+    items: list[tuple[str, str]] | None = None,
 ) -> Iterator[tuple[Iterator[UnitResult], int]]:
     """The batch's results (not started) and the input count, once everything but the output
-    is checked; the engine (a Dask client it started) is shut down on exit."""
-    items = expand_inputs(inputs, recursive=recursive)
+    is checked; the engine (a Dask client it started) is shut down on exit. ``items``: the
+    inputs as the caller expanded them (``expand_inputs``), so that a folder still being
+    written to is listed once."""
+    if items is None:
+        items = expand_inputs(inputs, recursive=recursive)
     if not items:
         raise InvalidInputError(f"No input images found in {', '.join(map(str, inputs))}.")
     workers = options.workers if options.workers is not None else os.cpu_count() or 1
@@ -406,8 +410,13 @@ def track_files(
         raise InvalidInputError(f"Expected a live source on its own, got {', '.join(names)}.")
     sequence: dict[str, int] = {}  # each path's input
     position: dict[str, int] = {}  # an image file's place in its input: its time over fps
+    # Listed once: the batch runs on these, so a frame that lands in a folder after this has
+    # no time to miss (and a camera may be writing into the folder as it is tracked).
+    items: list[tuple[str, str]] = []
     for k, name in enumerate(names):
-        found = dict.fromkeys(p for p, _out in expand_inputs([name], recursive=recursive))
+        expanded = [] if is_live(name) else expand_inputs([name], recursive=recursive)
+        items += expanded
+        found = dict.fromkeys(p for p, _out in expanded)
         for index, path in enumerate(p for p in found if p not in sequence):
             sequence[path], position[path] = k, index
     lag = (0.0 if live else LAG_S) if lag_s is None else check_number(lag_s, "lag_s", low=0.0)
@@ -424,7 +433,8 @@ def track_files(
             total = None
         else:
             options = _Engine(engine, workers, scheduler, ship_bytes, executor)
-            results, total = stack.enter_context(_batch(inputs, config, options, every, recursive))
+            batch = _batch(inputs, config, options, every, recursive, items=items)
+            results, total = stack.enter_context(batch)
         writer = stack.enter_context(_output(out, fmt, force))
         videos = None if annotate_dir is None else stack.enter_context(VideoSink(annotate_dir))
 

@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 
 import posekit
+import posekit.batch
+import posekit.inputs
 from data_synth.dataset import read_truth, write_sequence
 from data_synth.evaluate import match_detections
 from posekit import Camera, Detector, Tracker
@@ -318,6 +320,33 @@ def test_a_bad_frame_in_a_folder_keeps_the_others_times(drift, tmp_path: Path) -
     records = [json.loads(line) for line in out.read_text().splitlines()]
     assert [Path(r["image"]).name for r in records] == names[:2] + names[3:]
     assert [r["time_s"] for r in records] == pytest.approx([0.0, 0.1, 0.3, 0.4, 0.5])
+
+
+def test_a_folder_written_to_while_it_is_tracked_is_listed_once(
+    drift, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A camera writing frames into the folder being tracked: a frame that lands after the
+    # folder was listed is left for the next run, not given a time of 0 among later frames.
+    folder, _truth, _outputs = drift
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    names = sorted(p.name for p in (folder / "images").iterdir())[:5]
+    for name in names[:4]:
+        (frames / name).write_bytes((folder / "images" / name).read_bytes())
+    listed = posekit.inputs.expand_inputs
+
+    def listing_then_a_frame_lands(*args: Any, **kwargs: Any) -> list[tuple[str, str]]:
+        items = listed(*args, **kwargs)
+        (frames / names[4]).write_bytes((folder / "images" / names[4]).read_bytes())
+        return items
+
+    monkeypatch.setattr(posekit.batch, "expand_inputs", listing_then_a_frame_lands)
+    out = tmp_path / "t.jsonl"
+    args = ["track", str(frames), "--camera", str(folder / "camera.yaml"), "--fps", "10"]
+    assert main([*args, "--out", str(out), "--quiet"]) == 0
+    records = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [Path(r["image"]).name for r in records] == names[:4]
+    assert [r["time_s"] for r in records] == pytest.approx([0.0, 0.1, 0.2, 0.3])
 
 
 def test_track_mistakes_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
