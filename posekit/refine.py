@@ -21,8 +21,10 @@ outwards; with them the fit works down to cells of ``MIN_CELL_PX_KNOWN`` px (3.5
 otherwise). The corners are the intersections of neighbouring lines. The band is kept
 narrower than one cell of the tag, and it stops short of the corners, where the neighbouring
 side blurs in. With lens distortion the pixel coordinates are undistorted first, so the sides
-are straight where they are fitted. All sides of all tags in an image are fitted together,
-vectorised.
+are straight where they are fitted. A pixel at its image's limit (0 or 255 in 8 bits) is
+clipped, not measured: where the model is past the limit it has no residual, so a white
+brighter than the sensor does not flatten the step and move the line. All sides of all tags
+in an image are fitted together, vectorised.
 
 Everything is in OpenCV's pixel convention (``docs/conventions.md``).
 """
@@ -96,6 +98,9 @@ class _Band(NamedTuple):
     values: FloatArray  # (P,) intensities
     edge: npt.NDArray[np.intp]  # (P,) the segment of each pixel, sorted
     tau: FloatArray  # (P,) position along the segment, -1 at p to 1 at q
+    #: (P,) +1 where a pixel is at its image's brightest value, -1 at its darkest, else 0;
+    #: None where no pixel is (:data:`_CLIPPED_AT`).
+    clipped: npt.NDArray[np.int8] | None = None
 
 
 def _band(
@@ -194,12 +199,24 @@ def _band(
     flat = flat[keep].astype(np.intp)
     edge = np.broadcast_to(step_edge[:, None], keep.shape)[keep]
     values = np.empty(len(edge))
+    clipped = np.zeros(len(edge), dtype=np.int8)
     # The segments of one image are consecutive, so are their pixels.
     bounds = np.searchsorted(image[edge], np.arange(len(grays) + 1))
     for i, gray in enumerate(grays):
         part = slice(bounds[i], bounds[i + 1])
         values[part] = gray.reshape(-1)[flat[part]]
-    return _Band(np.stack([x[keep], y[keep]], -1), values, edge, 2.0 * tau[keep] - 1.0)
+        limits = _CLIPPED_AT.get(gray.dtype)
+        if limits is not None:
+            clipped[part] = (values[part] >= limits[1]).astype(np.int8)
+            clipped[part] -= values[part] <= limits[0]
+    coords, tau = np.stack([x[keep], y[keep]], -1), 2.0 * tau[keep] - 1.0
+    return _Band(coords, values, edge, tau, clipped if clipped.any() else None)
+
+
+#: The values an image of each integer type clips its light to (its darkest and brightest).
+#: A pixel there says only that the light was at least (at most) that: the fit clips its
+#: model there too (:func:`_evaluate`).
+_CLIPPED_AT = {np.dtype(np.uint8): (0.0, 255.0), np.dtype(np.uint16): (0.0, 65535.0)}
 
 
 def _gauss_cdf(z: Float32Array) -> Float32Array:
@@ -279,6 +296,8 @@ class _Pixels(NamedTuple):
     #: The steps the tags' own cells put in the bands; None when no tag in the fit has them
     #: modelled (the plain step, at the plain step's cost).
     near: _Neighbours | None
+    #: +1 / -1 / 0 per pixel (``_Band.clipped``) as float32; None when no pixel is clipped.
+    clipped: Float32Array | None = None
 
     def take(self, blocks: npt.NDArray[np.bool_]) -> _Pixels:
         near = None if self.near is None else _Neighbours(*(a[blocks] for a in self.near))
@@ -289,6 +308,7 @@ class _Pixels(NamedTuple):
             self.x[blocks],
             self.y[blocks],
             near,
+            None if self.clipped is None else self.clipped[blocks],
         )
 
 
@@ -323,11 +343,15 @@ class _State(NamedTuple):
     cdf: Float32Array
     cost: FloatArray
     near: _NearState | None
+    #: 0 where a clipped pixel's model is past the clip (no residual, no derivative), else 1;
+    #: None when no pixel is clipped.
+    live: Float32Array | None = None
 
     def take(self, blocks: npt.NDArray[np.bool_], edges: npt.NDArray[np.bool_]) -> _State:
         near = None if self.near is None else _NearState(*(a[blocks] for a in self.near))
+        live = None if self.live is None else self.live[blocks]
         return _State(
-            self.residual[blocks], self.z[blocks], self.cdf[blocks], self.cost[edges], near
+            self.residual[blocks], self.z[blocks], self.cdf[blocks], self.cost[edges], near, live
         )
 
 
@@ -370,7 +394,12 @@ def _evaluate(
     """The model against the pixels: ``A0 + A1 tau + (B0 + B1 tau) Phi(z)``, ``z = (n . x -
     rho) / s``, plus, with ``px.near``, ``(B0 + B1 tau) w Phi(u) + C Phi(v)``: ``u = -z -
     depth / s`` (the step back to white where the data cell inside the border is white, ``w``
-    = ``bits``) and ``v = z - reach / s`` (the quiet zone's outer edge, where ``outer``)."""
+    = ``bits``) and ``v = z - reach / s`` (the quiet zone's outer edge, where ``outer``).
+
+    A pixel at its image's brightest value is only known to be at least that bright: where
+    the model is brighter still, the pixel has no residual (and, darkest, the same way
+    round). The model is clipped as the sensor clipped the light, so a saturated white side
+    does not flatten the step and move the line."""
     pb = params[owner].astype(np.float32)
     s = np.maximum(pb[:, _S : _S + 1], _F(1e-3))
     z = px.x * np.cos(pb[:, _ALPHA : _ALPHA + 1]) + px.y * np.sin(pb[:, _ALPHA : _ALPHA + 1])
@@ -389,8 +418,14 @@ def _evaluate(
         residual -= step * (cdf + px.near.bits * near.cdf_u)
         residual -= pb[:, _C : _C + 1] * px.near.outer * near.cdf_v
     residual *= px.mask
+    live = None
+    if px.clipped is not None:
+        # value - model < 0 at the bright clip (> 0 at the dark one): the model is past it.
+        past = px.clipped * residual < 0
+        live = (~past).astype(np.float32)
+        residual *= live
     squares = np.einsum("ij,ij->i", residual, residual, dtype=np.float64)
-    return _State(residual, z, cdf, np.add.reduceat(squares, first_block, axis=0), near)
+    return _State(residual, z, cdf, np.add.reduceat(squares, first_block, axis=0), near, live)
 
 
 def _jacobian(
@@ -430,6 +465,12 @@ def _jacobian(
     np.negative(net, out=J[:, _RHO])
     np.multiply(px.tau, J[:, _B0], out=J[:, _B1])
     np.negative(J[:, _S], out=J[:, _S])
+    if state.live is not None:
+        # Clipped pixels whose model is past the clip do not move with the parameters; the
+        # constant rows (A0, A1) are set again each time for that.
+        J[:, _A0] = px.mask
+        J[:, _A1] = px.tau
+        J *= state.live[:, None, :]
 
 
 def _gauss_newton(
@@ -594,7 +635,8 @@ def _fit_edges(
         _mask, bits, depth, outer, reach = layout.padded(*steps)
         near = _Neighbours(bits, depth, outer, reach)
     mask, values, tau, x, y = layout.padded(band.values, band.tau, rel_x, rel_y)
-    px = _Pixels(mask, values, tau, x, y, near)
+    clipped = None if band.clipped is None else layout.padded(band.clipped.astype(np.float64))[1]
+    px = _Pixels(mask, values, tau, x, y, near, clipped)
     # The band's reach from its mean point, for the stop test.
     extent = np.sqrt(
         np.maximum.reduceat((px.x * px.x + px.y * px.y).max(1), layout.first_block).astype(

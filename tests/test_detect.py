@@ -18,7 +18,7 @@ from data_synth.spec import SceneSpec
 from posekit import Camera, Detector, ImageError, InvalidInputError, angle_between
 from posekit.backends.apriltag import APRILTAG_PIXEL_OFFSET, AprilTagBackend
 from posekit.pose import tag_object_points
-from tests.conftest import scene, tag_spec
+from tests.conftest import CAMERA, scene, tag_spec
 
 
 def deg(r1: np.ndarray, r2: np.ndarray) -> float:
@@ -587,3 +587,28 @@ def test_white_data_cells_no_longer_pull_small_tags_sides_inward(far_views: dict
                 outward.append(float(((m.detection.corners - t) * out).sum(1).mean()))
     assert len(outward) >= 10
     assert abs(np.mean(outward)) < 0.007
+
+
+def test_a_white_clipped_by_the_sensor_no_longer_pulls_the_sides_inward() -> None:
+    """Paper brighter than the sensor's 255: the white side of each step is cut flat, and a
+    step fitted to it as it is (the library's line fit, and posekit's before) shrinks the
+    tag by about 0.1 px (measured 0.096 px, the library 0.101). posekit's fit clips its model
+    where the pixels are clipped (0.009 px)."""
+    from dataclasses import replace
+
+    from data_synth.render import render_scene
+
+    ours, theirs = [], []
+    for k in range(6):
+        tag = tag_spec(tag_id=3, distance=1.6, tilt_deg=(35.0, -20.0), spin_deg=10.0 + 7 * k)
+        spec = SceneSpec(1280, 720, CAMERA, (tag,), seed=k, blur_sigma=0.8, noise_sigma=2.0)
+        image, (truth,) = render_scene(replace(spec, gain=1.15))  # white 235 x 1.15 = 270
+        assert (image == 255).sum() > 2000  # the white cells and the quiet zone
+        (found,) = posekit.detect(image, camera=spec.camera_model(), tag_size=0.16)
+        (library,) = AprilTagBackend(decimate=1.0).detect(image)
+        t = truth.corners
+        out = (t - t.mean(0)) / np.linalg.norm(t - t.mean(0), axis=1, keepdims=True)
+        ours.append(((found.corners - t) * out).sum(1))
+        theirs.append(((library.corners - t) * out).sum(1))
+    assert np.mean(theirs) < -0.07  # the clipped white moves the library's sides inward
+    assert abs(np.mean(ours)) < 0.02 and np.abs(ours).max() < 0.05
