@@ -272,8 +272,10 @@ def read_live(source: str, *, every: int = 1, max_frames: int | None = None) -> 
     ends (or ``max_frames`` frames were read); a source that cannot be opened is one unit
     that carries the error.
 
-    ``time_s`` is the source's own timestamp where it gives one, else the time since it was
-    opened; ``frame`` counts the frames read.
+    ``time_s`` is seconds since the first frame: by the source's own timestamps where it
+    gives them, by this machine's clock for a frame that comes without one, and never going
+    back (a camera's timestamps may be seconds since boot, a frame's may be missing: one
+    clock, so that a tracker sees time go forward); ``frame`` counts the frames read.
     """
     check_int(every, "every", 1)
     capture = cv2.VideoCapture(int(source) if source.isdigit() else source)
@@ -281,15 +283,23 @@ def read_live(source: str, *, every: int = 1, max_frames: int | None = None) -> 
         if not capture.isOpened():
             yield Unit(source, source, error=f"{source}: cannot open the live source.")
             return
-        start = time.monotonic()
+        origin: float | None = None  # the source's timestamp of the first frame
+        last_time, last_clock = 0.0, time.monotonic()
         index = 0
         while max_frames is None or index < max_frames:
             ok, frame = capture.read()
             if not ok:
                 break
+            clock = time.monotonic()
+            stamp = float(capture.get(cv2.CAP_PROP_POS_MSEC)) / 1000.0
+            if stamp > 0 or index == 0:
+                origin = stamp if origin is None else origin
+                time_s = stamp - origin
+            else:  # no timestamp: the time since the previous frame, by this machine
+                time_s = last_time + (clock - last_clock)
+            time_s = max(time_s, last_time)
+            last_time, last_clock = time_s, clock
             if index % every == 0:
-                stamp = float(capture.get(cv2.CAP_PROP_POS_MSEC)) / 1000.0
-                time_s = stamp if stamp > 0 or index == 0 else time.monotonic() - start
                 pixels = np.asarray(frame, dtype=np.uint8)
                 name = f"live/frame_{index:06d}.png"
                 yield Unit(source, name, index, pixels, time_s=time_s)

@@ -291,6 +291,44 @@ def test_a_live_source_is_read_through_videocapture(drift, tmp_path: Path) -> No
     assert {r["image"] for r in records} == {url}
 
 
+class _Camera:
+    """A live source as ``cv2.VideoCapture`` gives it: frames with the timestamps (ms) a
+    camera reports, here seconds since boot, with one frame missing its own."""
+
+    def __init__(self, source: Any) -> None:
+        self.stamps_ms = [5_000_000.0, 5_000_033.0, 0.0, 5_000_100.0, 5_000_133.0]
+        self.read_count = 0
+
+    def isOpened(self) -> bool:  # noqa: N802 (OpenCV's name)
+        return True
+
+    def read(self) -> tuple[bool, np.ndarray | None]:
+        if self.read_count == len(self.stamps_ms):
+            return False, None
+        self.read_count += 1
+        return True, np.zeros((8, 8, 3), np.uint8)
+
+    def get(self, prop: int) -> float:
+        assert prop == cv2.CAP_PROP_POS_MSEC
+        return self.stamps_ms[self.read_count - 1]
+
+    def release(self) -> None:
+        pass
+
+
+def test_a_live_sources_times_go_forward_on_one_clock(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Seconds since the first frame by the camera's own clock; the frame without a
+    # timestamp gets this machine's time since the one before, not the time since opening
+    # (which went back 5000 s and stopped the tracker).
+    monkeypatch.setattr(cv2, "VideoCapture", _Camera)
+    times = [float(u.time_s or 0.0) for u in read_live("0")]
+    assert times[:2] == pytest.approx([0.0, 0.033]) and times[3:] == pytest.approx([0.1, 0.133])
+    assert times[1] <= times[2] <= times[3]
+    tracker = Tracker()
+    for t in times:
+        tracker.update([], t)  # in order
+
+
 def test_annotate_writes_a_video_as_a_video_unless_asked_for_frames(drift, tmp_path) -> None:
     folder, _truth, _outputs = drift
     video = tmp_path / "clip.mp4"
