@@ -656,13 +656,18 @@ def _fit_edges(
     ]
     params, cost, JtJ = _gauss_newton(np.stack(start, -1), layout, px, extent)
     n = np.stack([np.cos(params[:, _ALPHA]), np.sin(params[:, _ALPHA])], -1)
-    rms = np.sqrt(cost / safe_counts)
+    # The pixels that measured something: a clipped one mostly did not (its model past the
+    # clip, no residual), so the residual variance is over the others.
+    measured = layout.counts
+    if band.clipped is not None:
+        measured = measured - np.bincount(band.edge[band.clipped != 0], minlength=n_edges)
+    rms = np.sqrt(cost / np.maximum(measured, 1))
     blur = params[:, _S] / scale
     contrast = np.abs(params[:, _B0])
     ok = enough & np.isfinite(params).all(1)
     ok &= (blur > _BLUR_RANGE[0]) & (blur < _BLUR_RANGE[1])
     ok &= (contrast > _MIN_CONTRAST) & (rms < _MAX_RMS_SHARE * contrast)
-    line_cov = _line_covariance(JtJ, cost, layout.counts, n, origin)
+    line_cov = _line_covariance(JtJ, cost, measured, n, origin)
     ok &= np.isfinite(line_cov).all(axis=(1, 2))
     return _Fit(
         n, params[:, _RHO] + (n * origin).sum(-1), params[:, _S], params[:, _B0], ok, line_cov
