@@ -68,7 +68,7 @@ def add_parser(commands: Any) -> None:
         metavar="SECONDS",
         help=f"hold each frame until SECONDS of later frames have voted on its tags' "
         f"solutions (default {LAG_S:g} for videos and folders, 0 for live sources: "
-        "later sightings halve the wrong choices on far, near-frontal tags)",
+        "later sightings leave about a fifth of the wrong choices on far, near-frontal tags)",
     )
     parser.add_argument(
         "--annotate",

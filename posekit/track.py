@@ -24,7 +24,7 @@ sightings instead:
 - the written solution is the one whose tilt is nearer the curve at the frame's time.
 
 A run of frames whose corners favour the wrong solution is biased together (their evidence
-is as strong as their neighbours'), so it is the curve through the sightings around it, not
+nearly as strong as their neighbours'), so it is the curve through the sightings around it, not
 the run's own evidence, that outvotes it; no state but the window is kept, so a wrong choice
 cannot lock in. Every sighting is kept, whatever its ambiguity, and its ``resolved_by``
 becomes ``"track"``. A tag unseen for longer than ``max_gap_s`` starts a new track when it
@@ -204,7 +204,8 @@ class Tracker:
     - ``push(detections, time_s, item)`` holds the frame until ``lag_s`` seconds of later
       frames have voted too, and returns the frames that are ready (with the ``item`` given
       with each, such as the image); ``flush()`` returns the rest at the end. Later sightings
-      halve the wrong choices on far, near-frontal tags (docs/conventions.md, "Tracking").
+      leave about a fifth of the wrong choices on far, near-frontal tags
+      (docs/conventions.md, "Tracking").
 
     Parameters
     ----------
