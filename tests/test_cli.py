@@ -534,7 +534,10 @@ def test_the_output_suffix_chooses_the_format(dataset: Path, tmp_path: Path) -> 
 
 def test_a_closed_pipe_ends_quietly(dataset: Path) -> None:
     """`posekit detect ... | head -1` used to end in a BrokenPipeError traceback."""
-    command = [sys.executable, "-m", "posekit_cli", "detect", str(dataset / "images")]
+    # The folder 12 times: 72 images, about 400 kB of records, more than a pipe holds (64 KiB
+    # on Linux), so the command is still writing when the reader closes, however slowly the
+    # reader gets there (6 images' 33 kB could all be written first on a loaded machine).
+    command = [sys.executable, "-m", "posekit_cli", "detect", *[str(dataset / "images")] * 12]
     command += ["--camera", str(dataset / "camera.yaml"), "--tag-size", "0.16", "--workers", "1"]
     producer = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     assert producer.stdout is not None and producer.stderr is not None
