@@ -3,11 +3,12 @@
 Each output pixel is the mean of ``supersample**2`` samples on a regular grid inside it (not
 jittered): a pixel's coverage by an edge is exact to one sample, and along an edge those steps
 average out (raising ``supersample`` from 4 to 32 moved no corner of a test tag, found by the
-AprilTag library or by posekit, by more than 0.001 px). A sample at distorted pixel ``(u, v)`` is undistorted with the camera's own
-model, cast onto the tag plane through the inverse homography, and looked up in the tag's
-cells. Texture coordinates are edge-based: the tag's cell ``k`` spans ``[k, k + 1]`` cell
-widths, so the detection corners lie on cell edges, never on cell centres. Pixel centres are on
-integer coordinates (OpenCV's convention, ``docs/conventions.md``).
+AprilTag library or by posekit, by more than 0.001 px). A sample at distorted pixel ``(u, v)``
+is undistorted with the camera's own model, cast onto the tag plane through the inverse
+homography, and looked up in the tag's cells. Texture coordinates are edge-based: the tag's
+cell ``k`` spans ``[k, k + 1]`` cell widths, so the detection corners lie on cell edges, never
+on cell centres. Pixel centres are on integer coordinates (OpenCV's convention,
+``docs/conventions.md``).
 """
 
 from __future__ import annotations
