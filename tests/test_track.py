@@ -156,10 +156,10 @@ def _favouring_the_wrong_side(det: posekit.Detection, entry: Any) -> posekit.Det
 
 def test_a_run_of_frames_favouring_the_wrong_side_is_outvoted_by_the_motion(drift) -> None:
     # 40 frames (1.3 s) whose corners favour the flipped solution, each as strongly as the
-    # frame's own corners favoured its better one: the run's evidence outweighs its
-    # neighbours', and the evidence-weighted curve alone followed the run (16 of the 40
-    # tracked wrong). The sightings voting again for their tilt nearer the curve let the
-    # motion of the tag around the run decide.
+    # frame's own corners favoured its better one: the evidence-weighted curve alone
+    # followed much of the run (16 of the 40 tracked wrong, measured with the revote off).
+    # The sightings voting again for their tilt nearer the curve let the motion of the tag
+    # around the run decide.
     _folder, truth, outputs = drift
     run = range(50, 90)
     biased = [
