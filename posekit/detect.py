@@ -117,7 +117,6 @@ class Detector:
         resolved = {family.name: family for family in map(get_family, families)}
         self.families = tuple(resolved)
         self._families = resolved
-        self._width_at_border = {name: family.width_at_border for name, family in resolved.items()}
         self.backend_name = backend
         self.camera = camera
         self.tag_size = None if tag_size is None else check_positive(tag_size, "tag_size")
@@ -249,7 +248,7 @@ class Detector:
             fits = refine_quads_many(
                 [f.gray for f in found],
                 [np.array([d.corners for d in ds]).reshape(-1, 4, 2) for ds in batch],
-                [[self._width_at_border[d.family] for d in ds] for ds in batch],
+                [[self._families[d.family].width_at_border for d in ds] for ds in batch],
                 self.camera,
                 cells=[[self._printed(d.family, d.id) for d in ds] for ds in batch],
             )

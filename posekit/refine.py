@@ -64,8 +64,8 @@ _TOLERANCE_PX = 5e-4
 MIN_CELL_PX = 3.5
 #: The same for tags whose cells are known, so that the fit models the data cells and the
 #: quiet zone's edge. Below it a small inward bias remains (-0.01 to -0.02 px at 2-2.8 px cells
-#: on `far` renders) that costs the range more than the better corners gain: at 2.0 px the
-#: `crowded` preset's range p95 rose from 0.068 to 0.074 %.
+#: on `far` renders); at 2.0 px the `crowded` regression set's range p95 rose from 0.060 to
+#: 0.091 % (3 tags, whose corners and rotations got better, their ranges worse).
 MIN_CELL_PX_KNOWN = 2.8
 #: Largest corner move accepted from a fit (pixels). The detectors are better than this, but
 #: at the rim of a fisheye image (straight lines in a curved image) only just.
@@ -354,6 +354,28 @@ class _State(NamedTuple):
             self.residual[blocks], self.z[blocks], self.cdf[blocks], self.cost[edges], near, live
         )
 
+    def merged(
+        self, tried: _State, blocks: npt.NDArray[np.bool_], edges: npt.NDArray[np.bool_]
+    ) -> _State:
+        """``tried`` where ``blocks`` (n_blocks, 1) and ``edges`` (E,) say, else this: every
+        field, the neighbours' steps and the clipped pixels' liveness included (both states
+        come from the same pixels, so they hold the same optional fields)."""
+        near = live = None
+        if tried.near is not None and self.near is not None:
+            near = _NearState(
+                *(np.where(blocks, a, b) for a, b in zip(tried.near, self.near, strict=True))
+            )
+        if tried.live is not None and self.live is not None:
+            live = np.where(blocks, tried.live, self.live)
+        return _State(
+            np.where(blocks, tried.residual, self.residual),
+            np.where(blocks, tried.z, self.z),
+            np.where(blocks, tried.cdf, self.cdf),
+            np.where(edges, tried.cost, self.cost),
+            near,
+            live,
+        )
+
 
 class _Fit(NamedTuple):
     """Each edge's fitted line ``normal . x = rho`` and what the fit says of it."""
@@ -528,19 +550,7 @@ def _gauss_newton(
             params, state = trial, tried
         else:
             params = np.where(better[:, None], trial, params)
-            take = better[owner][:, None]
-            near = None
-            if tried.near is not None and state.near is not None:
-                near = _NearState(
-                    *(np.where(take, a, b) for a, b in zip(tried.near, state.near, strict=True))
-                )
-            state = _State(
-                np.where(take, tried.residual, state.residual),
-                np.where(take, tried.z, state.z),
-                np.where(take, tried.cdf, state.cdf),
-                np.where(better, tried.cost, state.cost),
-                near,
-            )
+            state = state.merged(tried, better[owner][:, None], better)
         lam = np.where(
             better, np.maximum(lam / _DAMPING_FACTOR, _DAMPING_FLOOR), lam * _DAMPING_FACTOR
         )
