@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import inspect
 import io
 import json
+import logging
 import math
 import os
 import shutil
@@ -19,6 +21,7 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from types import SimpleNamespace
 
 import cv2
 import pytest
@@ -32,6 +35,9 @@ from tests.conftest import Killer, imread, per_image, rendered_with_big_image
 pytest.importorskip("distributed", reason="the Dask engine needs posekit[dask]")
 import distributed
 from distributed import Client
+from distributed.core import Status
+
+from posekit.engines.cluster import _ClosingHeartbeat, start_client
 
 pytestmark = pytest.mark.skipif(
     not Path("/proc/self/fd").is_dir(), reason="finds worker processes through Linux's /proc"
@@ -262,6 +268,32 @@ def test_a_killed_dask_worker_loses_and_duplicates_nothing(
         ]
         del expected[big.name]
         assert per_image(tmp_path / "killed.jsonl") == expected
+
+
+def _filter_names(dask_worker: distributed.Worker) -> list[str]:
+    return [type(f).__name__ for f in logging.getLogger("distributed.worker").filters]
+
+
+def test_a_closing_workers_cut_off_heartbeat_stays_off_standard_error() -> None:
+    """The heartbeat a worker has in flight when it closes fails, and Dask logs that as an
+    error with a traceback (1 run in 20 of the killed-worker test above). The workers of
+    posekit's own LocalCluster drop that one record while closing, and nothing else."""
+    source = inspect.getsource(distributed.Worker.heartbeat)
+    assert 'logger.exception("Failed to communicate with scheduler during heartbeat.")' in source
+    with start_client(workers=2) as started:
+        assert set(map(tuple, started.run(_filter_names).values())) == {("_ClosingHeartbeat",)}
+
+    def record(message: str) -> logging.LogRecord:
+        return logging.LogRecord("distributed.worker", logging.ERROR, "", 0, message, None, None)
+
+    cut_off = record("Failed to communicate with scheduler during heartbeat.")
+    other = record("Worker stream died during communication")
+    worker = SimpleNamespace(status=Status.running)
+    quiet = _ClosingHeartbeat(worker)  # type: ignore[arg-type]
+    assert quiet.filter(cut_off) and quiet.filter(other)
+    for status in (Status.closing, Status.closing_gracefully, Status.closed):
+        worker.status = status
+        assert not quiet.filter(cut_off) and quiet.filter(other)
 
 
 def test_a_worker_of_another_posekit_version_is_refused(folder: Path, tmp_path: Path) -> None:

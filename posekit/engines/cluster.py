@@ -40,6 +40,7 @@ from distributed import (
     WorkerPlugin,
     get_worker,
 )
+from distributed.core import Status
 
 import posekit
 from posekit.engines.local import _DIED, CHUNK, _chunks, check_batch, keep_freed_memory
@@ -52,6 +53,7 @@ __all__ = [
     "IMAGES_PER_TASK",
     "VIDEO_TASK_FRAMES",
     "PosekitWorker",
+    "dask_setup",
     "iter_tasks",
     "run_on_dask",
     "run_task",
@@ -145,6 +147,27 @@ def run_task(plugin: str, task: Task) -> list[UnitResult]:
     return [result for chunk in _chunks(units, CHUNK) for result in pipeline.process(chunk)]
 
 
+class _ClosingHeartbeat(logging.Filter):
+    """Drops the error a worker logs when its heartbeat to the scheduler is cut off because the
+    worker itself is closing (dask/distributed#7105): a traceback on posekit's standard error
+    after a batch that succeeded. The same error from a running worker is kept."""
+
+    def __init__(self, worker: Worker) -> None:
+        super().__init__()
+        self.worker = worker
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        closing = self.worker.status in (Status.closing, Status.closing_gracefully, Status.closed)
+        return not (closing and "during heartbeat" in record.getMessage())
+
+
+def dask_setup(worker: Worker) -> None:
+    """Dask's preload hook, for the workers of the ``LocalCluster`` that :func:`start_client`
+    starts (whose logs are posekit's standard error): their shutdown drops the
+    closing-heartbeat error (:class:`_ClosingHeartbeat`)."""
+    logging.getLogger("distributed.worker").addFilter(_ClosingHeartbeat(worker))
+
+
 # Caller side ---------------------------------------------------------------------------------
 
 
@@ -215,6 +238,7 @@ def start_client(scheduler: str | None = None, *, workers: int = 1) -> Iterator[
         host="127.0.0.1",
         dashboard_address=":0",  # a free port: no clash with another cluster
         silence_logs=logging.ERROR,
+        preload=[__name__],  # dask_setup, in every worker process, replacements included
     )
     with cluster, Client(cluster) as client:
         yield client
