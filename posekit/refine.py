@@ -18,9 +18,11 @@ steps its neighbours put in the band, which a small tag's band cannot avoid:
 
 Without them, white data cells pull a small tag's fitted sides inwards and a dark background
 outwards; with them the fit works down to cells of ``MIN_CELL_PX_KNOWN`` px (3.5 px
-otherwise). The corners are the intersections of neighbouring lines. The band is kept
-narrower than one cell of the tag, and it stops short of the corners, where the neighbouring
-side blurs in. With lens distortion the pixel coordinates are undistorted first, so the sides
+otherwise). The cells' places along a side come through the tag's homography where a tilted
+tag's perspective or shear moves them (``PERSPECTIVE_CELLS``). The corners are the
+intersections of neighbouring lines. The band is kept narrower than one cell of the tag
+(for a plain step, narrower than the border is deep across the side, which a tilted tag
+foreshortens), and it stops short of the corners, where the neighbouring side blurs in. With lens distortion the pixel coordinates are undistorted first, so the sides
 are straight where they are fitted. A pixel at its image's limit (0 or 255 in 8 bits) is
 clipped, not measured: where the model is past the limit it has no residual, so a white
 brighter than the sensor does not flatten the step and move the line. All sides of all tags
@@ -67,6 +69,10 @@ MIN_CELL_PX = 3.5
 #: on `far` renders); at 2.0 px the `crowded` regression set's range p95 rose from 0.060 to
 #: 0.091 % (3 tags, whose corners and rotations got better, their ranges worse).
 MIN_CELL_PX_KNOWN = 2.8
+#: Tags whose cells are modelled: where a pixel's place along its side and its place on the
+#: tag (through the tag's homography) put it more than this many cells apart, the cells'
+#: steps are placed by the homography (:func:`_known_steps`).
+PERSPECTIVE_CELLS = 0.3
 #: Largest corner move accepted from a fit (pixels). The detectors are better than this, but
 #: at the rim of a fisheye image (straight lines in a curved image) only just.
 MAX_SHIFT_PX = 2.0
@@ -825,17 +831,28 @@ def refine_quads_many(
     sides = np.linalg.norm(np.roll(quads, -1, axis=1) - quads, axis=2)  # (T, 4), image px
     across = np.concatenate([np.asarray(c, dtype=np.float64).reshape(-1) for c in width_at_border])
     cell_px = sides.min(axis=1) / across
+    # Band and blur are chosen in image pixels; the fit runs in ideal ones. ``scale``: ideal
+    # pixels per image pixel across each side (1 without distortion; 3 and more at the rim
+    # of a fisheye image).
+    scale = _scale_across(quads, use_camera)  # (T, 4)
     # The cells are modelled where the band cannot clear them (cells under MIN_CELL_PX);
     # above, the plain step measured as well or better (range p95 on four presets).
     printed = [
         c if small else None
         for c, small in zip(_printed_cells(cells, sizes), cell_px < MIN_CELL_PX, strict=True)
     ]
-    # Band and blur are chosen in image pixels; the fit runs in ideal ones. ``scale``: ideal
-    # pixels per image pixel across each side (1 without distortion; 3 and more at the rim
-    # of a fisheye image).
-    scale = _scale_across(quads, use_camera).reshape(-1)
-    edge_width = np.repeat(np.clip(0.8 * cell_px, 1.2, 3.0), 4) * scale
+    # The band is narrower than the cells next to it: the tag's smallest cell and, for a
+    # plain step (the cells not modelled), the border's depth across the side where it is
+    # shallowest, in image pixels. A tilted tag's cells are foreshortened across its long
+    # sides, most at their far ends: there a band as wide as the shortest side's cells
+    # reached into the data cells.
+    clear_px = np.repeat(cell_px[:, None], 4, axis=1)
+    plain = np.array([c is None for c in printed])
+    if plain.any():
+        depth = _border_depth(ideal[plain], across[plain]) / scale[plain]
+        clear_px[plain] = np.minimum(clear_px[plain], depth)
+    scale = scale.reshape(-1)
+    edge_width = np.clip(0.8 * clear_px, 1.2, 3.0).reshape(-1) * scale
     p = ideal.reshape(-1, 2)
     q = np.roll(ideal, -1, axis=1).reshape(-1, 2)
     margin = 0.5 * edge_width + scale
@@ -941,15 +958,28 @@ def _known_steps(
     q = np.roll(ideal, -1, axis=1).reshape(-1, 2)
     length = np.linalg.norm(q - p, axis=1)
     sigma = (blur / np.maximum(length, 1e-9))[e]
+    H = _homographies(ideal)
+    # Which cell along the side a pixel faces, from its place on the tag (through the
+    # homography): a tilted tag's cells shrink along its sides towards the far corner, and
+    # their boundaries run along the neighbouring sides, not square to this one. At 55-60
+    # degrees the pixel's place along the side put the cells' steps up to a third of a cell
+    # off. Where the two differ by less than PERSPECTIVE_CELLS everywhere on a tag, the
+    # difference is of the order of what the detector's corners resolve and the place along
+    # the side is kept.
+    to_tag = np.linalg.inv(H).astype(np.float64)
+    on_tag = _apply(to_tag[tag], band.coords[:, None, :])[:, 0]
+    facing = np.choose(side, [on_tag[:, 0], on_tag[:, 1], 1.0 - on_tag[:, 0], 1.0 - on_tag[:, 1]])
+    off_cells = np.zeros(T)
+    np.maximum.at(off_cells, tag, np.abs(facing - pos) * across[tag])
+    facing = np.where((off_cells > PERSPECTIVE_CELLS)[tag], facing, pos)
     bits = np.zeros(len(e))
     for j in range(rows.shape[2]):
         lo, hi = j / across[tag], (j + 1) / across[tag]
-        bits += rows[tag, side, j] * (ndtr((pos - lo) / sigma) - ndtr((pos - hi) / sigma))
+        bits += rows[tag, side, j] * (ndtr((facing - lo) / sigma) - ndtr((facing - hi) / sigma))
     # The border's inner square (one cell in) and the quiet zone's outer one, through each
     # tag's homography from the unit square.
     unit = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
     toward = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])  # inward, per corner
-    H = _homographies(ideal)
     inner_sq = _apply(H, unit + toward / across[:, None, None])
     outer_sq = _apply(H, unit - toward * (quiet / across)[:, None, None])
     n_in = -outward
@@ -969,6 +999,25 @@ def _known_steps(
     outer = (known & (quiet > 0))[tag].astype(np.float64)
     reach = np.where(outer > 0, reach, 1e3)
     return (bits, np.where(known[tag], depth, 1e3), outer, reach), known
+
+
+def _border_depth(ideal: FloatArray, across: FloatArray) -> FloatArray:
+    """(T, 4): how deep the black border is across each side of each quad (T, 4, 2), at the
+    side's shallower end, in the quad's pixels: the distance from the side to the border's
+    inner square (one cell in, through the quad's homography; ``across`` (T,) cells from side
+    to side)."""
+    unit = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    toward = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])  # inward, per corner
+    inner = _apply(_homographies(ideal), unit + toward / across[:, None, None])
+    along = np.roll(ideal, -1, axis=1) - ideal
+    normal = np.stack([-along[..., 1], along[..., 0]], -1)
+    normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
+    centre = ideal.mean(axis=1, keepdims=True)
+    normal *= np.sign(((centre - ideal) * normal).sum(-1, keepdims=True))  # into the quad
+    at_p = ((inner - ideal) * normal).sum(-1)
+    at_q = ((np.roll(inner, -1, axis=1) - ideal) * normal).sum(-1)
+    out: FloatArray = np.minimum(at_p, at_q)
+    return out
 
 
 def _homographies(corners: FloatArray) -> FloatArray:

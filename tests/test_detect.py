@@ -612,3 +612,40 @@ def test_a_white_clipped_by_the_sensor_no_longer_pulls_the_sides_inward() -> Non
         theirs.append(((library.corners - t) * out).sum(1))
     assert np.mean(theirs) < -0.07  # the clipped white moves the library's sides inward
     assert abs(np.mean(ours)) < 0.02 and np.abs(ours).max() < 0.05
+
+
+def _tilted_views(tilt_deg: tuple[float, float], distance: float) -> list[float]:
+    """RMS corner errors (px) of a 0.06 m tag seen from ``distance`` at ``tilt_deg``, four
+    spins and noise seeds (noise 1 grey level, so that what is left is the fit's bias)."""
+    from data_synth.render import render_scene
+
+    errors = []
+    for k in range(4):
+        tag = tag_spec(
+            tag_id=5 + k, size=0.06, distance=distance, tilt_deg=tilt_deg, spin_deg=10 + 20 * k
+        )
+        spec = SceneSpec(1280, 720, CAMERA, (tag,), seed=k, blur_sigma=0.8, noise_sigma=1.0)
+        image, (truth,) = render_scene(spec)
+        (found,) = posekit.detect(image, camera=spec.camera_model(), tag_size=0.06)
+        assert found.refined
+        errors.append(float(np.sqrt(np.mean((found.corners - truth.corners) ** 2))))
+    return errors
+
+
+def test_a_tilted_tags_band_stays_clear_of_its_foreshortened_border() -> None:
+    """Tilted 50 and 40 degrees at 1.4 m, the tag's shortest side has 3.7 px cells (a plain
+    step, its cells not modelled), but across its long sides the border is 2.8 px deep at
+    the far end: a band as wide as the shortest side's cells reached into the data cells
+    (0.088-0.104 px RMS before, measured). The band now stays within the border's depth."""
+    errors = _tilted_views((50.0, 40.0), 1.4)
+    assert np.mean(errors) < 0.07, errors  # 0.057 measured
+
+
+def test_a_tilted_small_tags_cells_are_placed_through_its_homography() -> None:
+    """A 0.06 m tag at 1.4 m tilted 55 and 30 degrees has 3.4 px cells, modelled with the
+    steps of the data cells next to its border. Their places along each side came from the
+    pixel's place along the side in the image, up to a third of a cell off on a tag this
+    tilted (0.055-0.088 px RMS, measured); through the tag's homography they are where the
+    cells are (0.019-0.036 px)."""
+    errors = _tilted_views((55.0, 30.0), 1.4)
+    assert np.mean(errors) < 0.045, errors  # 0.025 measured
