@@ -22,8 +22,9 @@ otherwise). The cells' places along a side come through the tag's homography whe
 tag's perspective or shear moves them (``PERSPECTIVE_CELLS``). The corners are the
 intersections of neighbouring lines. The band is kept narrower than one cell of the tag
 (for a plain step, narrower than the border is deep across the side, which a tilted tag
-foreshortens), and it stops short of the corners, where the neighbouring side blurs in. With lens distortion the pixel coordinates are undistorted first, so the sides
-are straight where they are fitted. A pixel at its image's limit (0 or 255 in 8 bits) is
+foreshortens), and it stops short of the corners, where the neighbouring side blurs in.
+With lens distortion the pixel coordinates are undistorted first, so the sides are straight
+where they are fitted. A pixel at its image's limit (0 or 255 in 8 bits) is
 clipped, not measured: where the model is past the limit it has no residual, so a white
 brighter than the sensor does not flatten the step and move the line. All sides of all tags
 in an image are fitted together, vectorised.
