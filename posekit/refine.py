@@ -964,15 +964,20 @@ def _known_steps(
     # homography): a tilted tag's cells shrink along its sides towards the far corner, and
     # their boundaries run along the neighbouring sides, not square to this one. At 55-60
     # degrees the pixel's place along the side put the cells' steps up to a third of a cell
-    # off. Where the two differ by less than PERSPECTIVE_CELLS everywhere on a tag, the
-    # difference is of the order of what the detector's corners resolve and the place along
-    # the side is kept.
-    to_tag = np.linalg.inv(H).astype(np.float64)
-    on_tag = _apply(to_tag[tag], band.coords[:, None, :])[:, 0]
-    facing = np.choose(side, [on_tag[:, 0], on_tag[:, 1], 1.0 - on_tag[:, 0], 1.0 - on_tag[:, 1]])
+    # off. Where the two differ by less than PERSPECTIVE_CELLS everywhere on a tag, the place
+    # along the side is kept: below that the homography's place (from the detector's
+    # corners) moved `far` tags' errors both ways; above it every measure improved.
+    facing = pos.copy()
+    mine = known[tag]  # only the modelled tags' pixels use their cells
+    h = np.linalg.inv(H)[tag[mine]]
+    x, y = band.coords[mine, 0], band.coords[mine, 1]
+    w = h[:, 2, 0] * x + h[:, 2, 1] * y + h[:, 2, 2]
+    u = (h[:, 0, 0] * x + h[:, 0, 1] * y + h[:, 0, 2]) / w
+    v = (h[:, 1, 0] * x + h[:, 1, 1] * y + h[:, 1, 2]) / w
+    on_tag = np.choose(side[mine], [u, v, 1.0 - u, 1.0 - v])
     off_cells = np.zeros(T)
-    np.maximum.at(off_cells, tag, np.abs(facing - pos) * across[tag])
-    facing = np.where((off_cells > PERSPECTIVE_CELLS)[tag], facing, pos)
+    np.maximum.at(off_cells, tag[mine], np.abs(on_tag - pos[mine]) * across[tag[mine]])
+    facing[mine] = np.where((off_cells > PERSPECTIVE_CELLS)[tag[mine]], on_tag, pos[mine])
     bits = np.zeros(len(e))
     for j in range(rows.shape[2]):
         lo, hi = j / across[tag], (j + 1) / across[tag]
