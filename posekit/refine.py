@@ -851,7 +851,7 @@ def refine_quads_many(
     plain = np.array([c is None for c in printed])
     if plain.any():
         depth = _border_depth(ideal[plain], across[plain]) / scale[plain]
-        clear_px[plain] = np.minimum(clear_px[plain], depth)
+        clear_px[plain] = np.fmin(clear_px[plain], depth)  # NaN for a degenerate quad
     scale = scale.reshape(-1)
     edge_width = np.clip(0.8 * clear_px, 1.2, 3.0).reshape(-1) * scale
     p = ideal.reshape(-1, 2)
@@ -969,11 +969,16 @@ def _known_steps(
     # corners) moved `far` tags' errors both ways; above it every measure improved.
     facing = pos.copy()
     mine = known[tag]  # only the modelled tags' pixels use their cells
-    h = np.linalg.inv(H)[tag[mine]]
+    try:
+        to_tag = np.linalg.inv(H)
+    except np.linalg.LinAlgError:  # a degenerate quad, refused later
+        to_tag = np.linalg.pinv(H)
+    h = to_tag[tag[mine]]
     x, y = band.coords[mine, 0], band.coords[mine, 1]
     w = h[:, 2, 0] * x + h[:, 2, 1] * y + h[:, 2, 2]
-    u = (h[:, 0, 0] * x + h[:, 0, 1] * y + h[:, 0, 2]) / w
-    v = (h[:, 1, 0] * x + h[:, 1, 1] * y + h[:, 1, 2]) / w
+    with np.errstate(divide="ignore", invalid="ignore"):  # a degenerate quad's, refused later
+        u = (h[:, 0, 0] * x + h[:, 0, 1] * y + h[:, 0, 2]) / w
+        v = (h[:, 1, 0] * x + h[:, 1, 1] * y + h[:, 1, 2]) / w
     on_tag = np.choose(side[mine], [u, v, 1.0 - u, 1.0 - v])
     off_cells = np.zeros(T)
     np.maximum.at(off_cells, tag[mine], np.abs(on_tag - pos[mine]) * across[tag[mine]])
@@ -984,10 +989,8 @@ def _known_steps(
         bits += rows[tag, side, j] * (ndtr((facing - lo) / sigma) - ndtr((facing - hi) / sigma))
     # The border's inner square (one cell in) and the quiet zone's outer one, through each
     # tag's homography from the unit square.
-    unit = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
-    toward = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])  # inward, per corner
-    inner_sq = _apply(H, unit + toward / across[:, None, None])
-    outer_sq = _apply(H, unit - toward * (quiet / across)[:, None, None])
+    inner_sq = _apply(H, _UNIT_SQUARE + _INWARD / across[:, None, None])
+    outer_sq = _apply(H, _UNIT_SQUARE - _INWARD * (quiet / across)[:, None, None])
     n_in = -outward
 
     def depth_along(square: FloatArray, frac: FloatArray) -> FloatArray:
@@ -1012,18 +1015,23 @@ def _border_depth(ideal: FloatArray, across: FloatArray) -> FloatArray:
     side's shallower end, in the quad's pixels: the distance from the side to the border's
     inner square (one cell in, through the quad's homography; ``across`` (T,) cells from side
     to side)."""
-    unit = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
-    toward = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])  # inward, per corner
-    inner = _apply(_homographies(ideal), unit + toward / across[:, None, None])
-    along = np.roll(ideal, -1, axis=1) - ideal
-    normal = np.stack([-along[..., 1], along[..., 0]], -1)
-    normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
-    centre = ideal.mean(axis=1, keepdims=True)
-    normal *= np.sign(((centre - ideal) * normal).sum(-1, keepdims=True))  # into the quad
-    at_p = ((inner - ideal) * normal).sum(-1)
-    at_q = ((np.roll(inner, -1, axis=1) - ideal) * normal).sum(-1)
-    out: FloatArray = np.minimum(at_p, at_q)
+    with np.errstate(divide="ignore", invalid="ignore"):  # NaN for a degenerate quad
+        inner = _apply(_homographies(ideal), _UNIT_SQUARE + _INWARD / across[:, None, None])
+        along = np.roll(ideal, -1, axis=1) - ideal
+        normal = np.stack([-along[..., 1], along[..., 0]], -1)
+        normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
+        centre = ideal.mean(axis=1, keepdims=True)
+        normal *= np.sign(((centre - ideal) * normal).sum(-1, keepdims=True))  # into the quad
+        at_p = ((inner - ideal) * normal).sum(-1)
+        at_q = ((np.roll(inner, -1, axis=1) - ideal) * normal).sum(-1)
+        out: FloatArray = np.minimum(at_p, at_q)
     return out
+
+
+#: The unit square's corners, in the order of a tag's corners, and the way into the square
+#: from each.
+_UNIT_SQUARE = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+_INWARD = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
 
 
 def _homographies(corners: FloatArray) -> FloatArray:
@@ -1039,7 +1047,10 @@ def _homographies(corners: FloatArray) -> FloatArray:
     A[:, 0::2, 6], A[:, 0::2, 7] = -u * x, -u * y
     A[:, 1::2, 6], A[:, 1::2, 7] = -v * x, -v * y
     b = corners.reshape(T, 8)
-    h = np.linalg.solve(A, b[..., None])[..., 0]
+    try:
+        h = np.linalg.solve(A, b[..., None])[..., 0]
+    except np.linalg.LinAlgError:  # a degenerate quad (its corners on a line): refused later
+        h = (np.linalg.pinv(A) @ b[..., None])[..., 0]
     out: FloatArray = np.concatenate([h, np.ones((T, 1))], axis=1).reshape(T, 3, 3)
     return out
 

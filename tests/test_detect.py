@@ -649,3 +649,24 @@ def test_a_tilted_small_tags_cells_are_placed_through_its_homography() -> None:
     cells are (0.019-0.036 px)."""
     errors = _tilted_views((55.0, 30.0), 1.4)
     assert np.mean(errors) < 0.045, errors  # 0.025 measured
+
+
+@pytest.mark.parametrize("with_cells", [False, True])
+def test_a_quad_with_its_corners_on_a_line_is_refused_not_an_error(with_cells: bool) -> None:
+    """The edge fit places a tag's cells through its homography, which a quad with its
+    corners on one line does not have: the fit refuses it (``ok`` False, the corners as
+    given) instead of raising numpy's LinAlgError (it did, with the cells given)."""
+    from posekit.families import printed_cells
+    from posekit.refine import refine_quads_many
+
+    gray = np.full((100, 100), 200, np.uint8)
+    gray[30:60, 30:60] = 40
+    cells = [[printed_cells(posekit.get_family("tag36h11"), 3)]] if with_cells else None
+    on_a_line = [[30, 30], [40, 30], [50, 30], [60, 30]]
+    folded = [[30, 30], [60, 30], [30, 30], [60, 30]]
+    for quad in (on_a_line, folded):
+        corners = np.array([quad], dtype=float)
+        with np.errstate(divide="raise", invalid="raise"):
+            (fit,) = refine_quads_many([gray], [corners], [[8]], cells=cells)[0]
+        assert not fit.ok
+        np.testing.assert_array_equal(fit.corners, corners[0])
