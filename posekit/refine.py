@@ -983,10 +983,16 @@ def _known_steps(
     off_cells = np.zeros(T)
     np.maximum.at(off_cells, tag[mine], np.abs(on_tag - pos[mine]) * across[tag[mine]])
     facing[mine] = np.where((off_cells > PERSPECTIVE_CELLS)[tag[mine]], on_tag, pos[mine])
+    # The cells' whiteness along the side, blurred: a sum of blurred steps, one at each cell
+    # boundary where the whiteness changes, for the modelled tags' pixels.
     bits = np.zeros(len(e))
-    for j in range(rows.shape[2]):
-        lo, hi = j / across[tag], (j + 1) / across[tag]
-        bits += rows[tag, side, j] * (ndtr((facing - lo) / sigma) - ndtr((facing - hi) / sigma))
+    t_m = tag[mine]
+    steps = np.diff(rows[t_m, side[mine]], axis=1, prepend=0.0, append=0.0)  # (P_m, W + 1)
+    at, blurred = facing[mine], sigma[mine]
+    whiteness = np.zeros(len(t_m))
+    for j in range(steps.shape[1]):
+        whiteness += steps[:, j] * ndtr((at - j / across[t_m]) / blurred)
+    bits[mine] = whiteness
     # The border's inner square (one cell in) and the quiet zone's outer one, through each
     # tag's homography from the unit square.
     inner_sq = _apply(H, _UNIT_SQUARE + _INWARD / across[:, None, None])
