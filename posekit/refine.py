@@ -90,8 +90,10 @@ class EdgeFit:
 
     corners: FloatArray  # (4, 2) refined corners, or the input corners when ok is False
     ok: bool
-    blur: FloatArray  # (4,) fitted edge widths s in pixels
-    contrast: FloatArray  # (4,) fitted step heights B
+    #: (4,) fitted edge widths s in pixels, and step heights B; NaN for a tag whose cells are
+    #: too small to fit (under MIN_CELL_PX, or MIN_CELL_PX_KNOWN with its cells given)
+    blur: FloatArray
+    contrast: FloatArray
     shift: float  # largest corner move in pixels
     #: (8, 8) covariance of (x0, y0, ..., x3, y3) in image pixels^2, from the fits' residuals;
     #: None when ok is False.
@@ -828,20 +830,50 @@ def refine_quads_many(
         return [[] for _ in sizes]
     use_camera = camera if camera is not None and camera.has_distortion else None
     quads = np.concatenate(quads_per_image)
-    ideal = use_camera.undistort_points(quads) if use_camera is not None else quads
     sides = np.linalg.norm(np.roll(quads, -1, axis=1) - quads, axis=2)  # (T, 4), image px
     across = np.concatenate([np.asarray(c, dtype=np.float64).reshape(-1) for c in width_at_border])
     cell_px = sides.min(axis=1) / across
-    # Band and blur are chosen in image pixels; the fit runs in ideal ones. ``scale``: ideal
-    # pixels per image pixel across each side (1 without distortion; 3 and more at the rim
-    # of a fisheye image).
-    scale = _scale_across(quads, use_camera)  # (T, 4)
     # The cells are modelled where the band cannot clear them (cells under MIN_CELL_PX);
     # above, the plain step measured as well or better (range p95 on four presets).
     printed = [
         c if small else None
         for c, small in zip(_printed_cells(cells, sizes), cell_px < MIN_CELL_PX, strict=True)
     ]
+    # Tags with cells smaller than the fit takes are not fitted at all (each side's fit is its
+    # own, so leaving them out changes no other): on real photos most of the small tags.
+    modelled = np.array([c is not None for c in printed])
+    fitted = np.flatnonzero(cell_px >= np.where(modelled, MIN_CELL_PX_KNOWN, MIN_CELL_PX))
+    fits = [
+        EdgeFit(quad.copy(), False, np.full(4, np.nan), np.full(4, np.nan), 0.0) for quad in quads
+    ]
+    if len(fitted):
+        image = np.repeat(np.arange(len(sizes)), sizes)[fitted]
+        chosen = [printed[i] for i in fitted]
+        done = _fit_tags(grays, image, quads[fitted], across[fitted], chosen, use_camera, max_shift)
+        for i, fit in zip(fitted, done, strict=True):
+            fits[i] = fit
+    bounds = itertools.accumulate(sizes, initial=0)
+    return [fits[a:b] for a, b in itertools.pairwise(bounds)]
+
+
+def _fit_tags(
+    grays: Sequence[npt.NDArray[np.generic]],
+    image: npt.NDArray[np.intp],
+    quads: FloatArray,
+    across: FloatArray,
+    printed: Sequence[npt.NDArray[np.bool_] | None],
+    use_camera: Camera | None,
+    max_shift: float,
+) -> list[EdgeFit]:
+    """The edge fit of tags (T, 4, 2) in the images ``grays[image]`` (``image`` (T,), sorted),
+    ``across`` cells from side to side, their cells where ``printed`` gives them."""
+    ideal = use_camera.undistort_points(quads) if use_camera is not None else quads
+    sides = np.linalg.norm(np.roll(quads, -1, axis=1) - quads, axis=2)  # (T, 4), image px
+    cell_px = sides.min(axis=1) / across
+    # Band and blur are chosen in image pixels; the fit runs in ideal ones. ``scale``: ideal
+    # pixels per image pixel across each side (1 without distortion; 3 and more at the rim
+    # of a fisheye image).
+    scale = _scale_across(quads, use_camera)  # (T, 4)
     # The band is narrower than the cells next to it: the tag's smallest cell and, for a
     # plain step (the cells not modelled), the border's depth across the side where it is
     # shallowest, in image pixels. A tilted tag's cells are foreshortened across its long
@@ -857,8 +889,7 @@ def refine_quads_many(
     p = ideal.reshape(-1, 2)
     q = np.roll(ideal, -1, axis=1).reshape(-1, 2)
     margin = 0.5 * edge_width + scale
-    image = np.repeat(np.arange(len(sizes)), 4 * np.asarray(sizes, dtype=np.intp))
-    band = _band(grays, image, p, q, edge_width, margin, use_camera)
+    band = _band(grays, np.repeat(image, 4), p, q, edge_width, margin, use_camera)
     along = q - p
     normal = np.stack([along[:, 1], -along[:, 0]], -1) / np.linalg.norm(along, axis=1)[:, None]
     rho = (normal * p).sum(-1)
@@ -866,7 +897,7 @@ def refine_quads_many(
     inward = (normal * centre).sum(-1) - rho > 0
     normal = np.where(inward[:, None], -normal, normal)
     rho = np.where(inward, -rho, rho)
-    steps, modelled = _known_steps(band, ideal, normal, printed, across, _BLUR_START_PX * scale)
+    steps, _modelled = _known_steps(band, ideal, normal, printed, across, _BLUR_START_PX * scale)
     fit = _fit_edges(band, normal, rho, scale, steps)
     blur = (fit.blur / scale).reshape(-1, 4)  # image pixels
     contrast = fit.contrast.reshape(-1, 4)
@@ -881,9 +912,8 @@ def refine_quads_many(
         J = corners_jacobian(use_camera.distort_points, ideal_corners)  # (T, 8, 8)
         corner_cov = J @ corner_cov @ J.transpose(0, 2, 1)
     shift = np.linalg.norm(refined - quads, axis=2).max(axis=1)
-    smallest = np.where(modelled, MIN_CELL_PX_KNOWN, MIN_CELL_PX)
-    good = fit.ok.reshape(-1, 4).all(axis=1) & (cell_px >= smallest) & finite & (shift <= max_shift)
-    fits = [
+    good = fit.ok.reshape(-1, 4).all(axis=1) & finite & (shift <= max_shift)
+    return [
         EdgeFit(
             refined[i].copy() if good[i] else quads[i].copy(),
             bool(good[i]),
@@ -894,8 +924,6 @@ def refine_quads_many(
         )
         for i in range(len(quads))
     ]
-    bounds = itertools.accumulate(sizes, initial=0)
-    return [fits[a:b] for a, b in itertools.pairwise(bounds)]
 
 
 def _printed_cells(
