@@ -879,24 +879,25 @@ def _fit_tags(
     # shallowest, in image pixels. A tilted tag's cells are foreshortened across its long
     # sides, most at their far ends: there a band as wide as the shortest side's cells
     # reached into the data cells.
-    clear_px = np.repeat(cell_px[:, None], 4, axis=1)
-    plain = np.array([c is None for c in printed])
-    if plain.any():
-        depth = _border_depth(ideal[plain], across[plain]) / scale[plain]
-        clear_px[plain] = np.fmin(clear_px[plain], depth)  # NaN for a degenerate quad
-    scale = scale.reshape(-1)
-    edge_width = np.clip(0.8 * clear_px, 1.2, 3.0).reshape(-1) * scale
     p = ideal.reshape(-1, 2)
     q = np.roll(ideal, -1, axis=1).reshape(-1, 2)
-    margin = 0.5 * edge_width + scale
-    band = _band(grays, np.repeat(image, 4), p, q, edge_width, margin, use_camera)
     along = q - p
     normal = np.stack([along[:, 1], -along[:, 0]], -1) / np.linalg.norm(along, axis=1)[:, None]
     rho = (normal * p).sum(-1)
     centre = np.repeat(ideal.mean(axis=1), 4, axis=0)
     inward = (normal * centre).sum(-1) - rho > 0
-    normal = np.where(inward[:, None], -normal, normal)
+    normal = np.where(inward[:, None], -normal, normal)  # out of the tag
     rho = np.where(inward, -rho, rho)
+    clear_px = np.repeat(cell_px[:, None], 4, axis=1)
+    plain = np.array([c is None for c in printed])
+    if plain.any():
+        into = -normal.reshape(-1, 4, 2)[plain]
+        depth = _border_depth(ideal[plain], across[plain], into) / scale[plain]
+        clear_px[plain] = np.fmin(clear_px[plain], depth)  # NaN for a degenerate quad
+    scale = scale.reshape(-1)
+    edge_width = np.clip(0.8 * clear_px, 1.2, 3.0).reshape(-1) * scale
+    margin = 0.5 * edge_width + scale
+    band = _band(grays, np.repeat(image, 4), p, q, edge_width, margin, use_camera)
     steps, _modelled = _known_steps(band, ideal, normal, printed, across, _BLUR_START_PX * scale)
     fit = _fit_edges(band, normal, rho, scale, steps)
     blur = (fit.blur / scale).reshape(-1, 4)  # image pixels
@@ -1025,13 +1026,10 @@ def _known_steps(
     # tag's homography from the unit square.
     inner_sq = _apply(H, _UNIT_SQUARE + _INWARD / across[:, None, None])
     outer_sq = _apply(H, _UNIT_SQUARE - _INWARD * (quiet / across)[:, None, None])
-    n_in = -outward
+    inward = -outward.reshape(-1, 4, 2)
 
     def depth_along(square: FloatArray, frac: FloatArray) -> FloatArray:
-        a = square.reshape(-1, 2)
-        b = np.roll(square, -1, axis=1).reshape(-1, 2)
-        d0 = ((a - p) * n_in).sum(-1)[e]
-        d1 = ((b - p) * n_in).sum(-1)[e]
+        d0, d1 = (d.reshape(-1)[e] for d in _side_depths(square, ideal, inward))
         out: FloatArray = d0 + (d1 - d0) * frac
         return out
 
@@ -1044,22 +1042,26 @@ def _known_steps(
     return (bits, np.where(known[tag], depth, 1e3), outer, reach), known
 
 
-def _border_depth(ideal: FloatArray, across: FloatArray) -> FloatArray:
+def _border_depth(ideal: FloatArray, across: FloatArray, inward: FloatArray) -> FloatArray:
     """(T, 4): how deep the black border is across each side of each quad (T, 4, 2), at the
     side's shallower end, in the quad's pixels: the distance from the side to the border's
     inner square (one cell in, through the quad's homography; ``across`` (T,) cells from side
-    to side)."""
+    to side; ``inward`` (T, 4, 2) the sides' unit normals into the quad)."""
     with np.errstate(divide="ignore", invalid="ignore"):  # NaN for a degenerate quad
         inner = _apply(_homographies(ideal), _UNIT_SQUARE + _INWARD / across[:, None, None])
-        along = np.roll(ideal, -1, axis=1) - ideal
-        normal = np.stack([-along[..., 1], along[..., 0]], -1)
-        normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-12)
-        centre = ideal.mean(axis=1, keepdims=True)
-        normal *= np.sign(((centre - ideal) * normal).sum(-1, keepdims=True))  # into the quad
-        at_p = ((inner - ideal) * normal).sum(-1)
-        at_q = ((np.roll(inner, -1, axis=1) - ideal) * normal).sum(-1)
-        out: FloatArray = np.minimum(at_p, at_q)
+        out: FloatArray = np.minimum(*_side_depths(inner, ideal, inward))
     return out
+
+
+def _side_depths(
+    square: FloatArray, ideal: FloatArray, inward: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """How far inside each side of the quads ``ideal`` (T, 4, 2), along ``inward`` (T, 4, 2),
+    the two ends of the matching side of ``square`` (T, 4, 2) lie: (T, 4) at the side's first
+    corner, (T, 4) at its second."""
+    at_p = ((square - ideal) * inward).sum(-1)
+    at_q = ((np.roll(square, -1, axis=1) - ideal) * inward).sum(-1)
+    return at_p, at_q
 
 
 #: The unit square's corners, in the order of a tag's corners, and the way into the square
