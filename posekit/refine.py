@@ -898,7 +898,7 @@ def _fit_tags(
     edge_width = np.clip(0.8 * clear_px, 1.2, 3.0).reshape(-1) * scale
     margin = 0.5 * edge_width + scale
     band = _band(grays, np.repeat(image, 4), p, q, edge_width, margin, use_camera)
-    steps, _modelled = _known_steps(band, ideal, normal, printed, across, _BLUR_START_PX * scale)
+    steps = _known_steps(band, ideal, normal, printed, across, _BLUR_START_PX * scale)
     fit = _fit_edges(band, normal, rho, scale, steps)
     blur = (fit.blur / scale).reshape(-1, 4)  # image pixels
     contrast = fit.contrast.reshape(-1, 4)
@@ -957,7 +957,7 @@ def _known_steps(
     printed: Sequence[npt.NDArray[np.bool_] | None],
     across: FloatArray,
     blur: FloatArray,
-) -> tuple[tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None, npt.NDArray[np.bool_]]:
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None:
     """What the printed cells put in each band pixel besides its own side's step, for the
     sides of tags (``ideal`` (T, 4, 2), ``outward`` their unit normals (4 T, 2)):
 
@@ -968,12 +968,12 @@ def _known_steps(
       its distance out of the line (ideal px);
 
     the depths from each tag's homography (the detector's corners); None where no tag's cells
-    are known. Also which tags are known.
+    are known.
     """
     T = len(ideal)
     known = np.array([c is not None for c in printed])
     if not known.any():
-        return None, known
+        return None
     width = across.astype(np.intp)
     rows = np.zeros((T, 4, int(width.max())))
     quiet = np.zeros(T)
@@ -1039,7 +1039,7 @@ def _known_steps(
     reach = -depth_along(outer_sq, np.clip((pos + q_e) / (1.0 + 2.0 * q_e), 0, 1))
     outer = (known & (quiet > 0))[tag].astype(np.float64)
     reach = np.where(outer > 0, reach, 1e3)
-    return (bits, np.where(known[tag], depth, 1e3), outer, reach), known
+    return bits, np.where(known[tag], depth, 1e3), outer, reach
 
 
 def _border_depth(ideal: FloatArray, across: FloatArray, inward: FloatArray) -> FloatArray:
