@@ -849,7 +849,8 @@ def refine_quads_many(
     if len(fitted):
         image = np.repeat(np.arange(len(sizes)), sizes)[fitted]
         chosen = [printed[i] for i in fitted]
-        done = _fit_tags(grays, image, quads[fitted], across[fitted], chosen, use_camera, max_shift)
+        subset = (quads[fitted], across[fitted], cell_px[fitted], chosen)
+        done = _fit_tags(grays, image, *subset, use_camera, max_shift)
         for i, fit in zip(fitted, done, strict=True):
             fits[i] = fit
     bounds = itertools.accumulate(sizes, initial=0)
@@ -861,15 +862,15 @@ def _fit_tags(
     image: npt.NDArray[np.intp],
     quads: FloatArray,
     across: FloatArray,
+    cell_px: FloatArray,
     printed: Sequence[npt.NDArray[np.bool_] | None],
     use_camera: Camera | None,
     max_shift: float,
 ) -> list[EdgeFit]:
     """The edge fit of tags (T, 4, 2) in the images ``grays[image]`` (``image`` (T,), sorted),
-    ``across`` cells from side to side, their cells where ``printed`` gives them."""
+    ``across`` cells from side to side, ``cell_px`` (T,) image pixels a cell along the
+    shortest side, their cells where ``printed`` gives them."""
     ideal = use_camera.undistort_points(quads) if use_camera is not None else quads
-    sides = np.linalg.norm(np.roll(quads, -1, axis=1) - quads, axis=2)  # (T, 4), image px
-    cell_px = sides.min(axis=1) / across
     # Band and blur are chosen in image pixels; the fit runs in ideal ones. ``scale``: ideal
     # pixels per image pixel across each side (1 without distortion; 3 and more at the rim
     # of a fisheye image).
