@@ -48,6 +48,7 @@ from data_synth.evaluate import Match, corner_chi2, detector_for, match_detectio
 from data_synth.render import TagTruth, render_scene
 from posekit.backends.apriltag import APRILTAG_PIXEL_OFFSET, from_library
 from posekit.detection import Detection
+from posekit.families import get_family, opencv_dictionary
 from posekit.image import GrayImage, load_image, to_gray
 
 REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
@@ -249,17 +250,27 @@ def bench_ghosts() -> None:
             run = library([family], decimate)
             row.append(f"library d{decimate:g} {sum(len(run(g)) for g in images)}")
         print(f"  {family:12s} " + ", ".join(row))
-    for family in ("DICT_4X4_50", "DICT_4X4_100", "DICT_4X4_250", "DICT_4X4_1000"):
+    for family in (
+        "DICT_4X4_50",
+        "DICT_4X4_100",
+        "DICT_4X4_250",
+        "DICT_4X4_1000",
+        "tag16h5",
+        "tag25h9",
+    ):
         det = posekit.Detector(family, backend="aruco", refine=False)
-        opencv = cv2.aruco.ArucoDetector(
-            cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, family))
-        )
+        kept = posekit.Detector(family, backend="aruco", refine=False, refuse_misread=False)
+        opencv = cv2.aruco.ArucoDetector(opencv_dictionary(get_family(family)))
         ours = sum(len(det.detect(g)) for g in images)
+        misread = sum(len(kept.detect(g)) for g in images)
         theirs = sum(
             0 if ids is None else len(ids)
             for _, ids, _ in (opencv.detectMarkers(g) for g in images)
         )
-        print(f"  {family:12s} posekit aruco {ours}, OpenCV ArucoDetector defaults {theirs}")
+        print(
+            f"  {family:12s} posekit aruco {ours} ({misread} with --keep-misread), "
+            f"OpenCV ArucoDetector defaults {theirs}"
+        )
 
 
 def main() -> None:

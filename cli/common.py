@@ -75,6 +75,13 @@ def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
         help="AprilTag decision-margin floor (default per family: 0; tag16h5 25, tag25h9 5)",
     )
     parser.add_argument(
+        "--keep-misread",
+        action="store_true",
+        help="keep detections of weak families (25 bits or fewer: 4x4 and 5x5 ArUco, tag16h5, "
+        "tag25h9) whose quad a finer marker explains better, such as a tag36h11 tag decoded "
+        "as DICT_4X4_1000 (refused by default)",
+    )
+    parser.add_argument(
         "--no-refine",
         action="store_true",
         help="keep the backend's corners (no sub-pixel edge fit)",
@@ -181,6 +188,8 @@ def detector_config(args: argparse.Namespace) -> DetectorConfig:
             if args.backend != "apriltag":
                 raise UsageError(f"{flag} applies to the apriltag backend only.")
             options[key] = value
+    if args.keep_misread:
+        options["refuse_misread"] = False
     layout = Layout.from_file(args.layout) if args.layout else None
     if layout is not None and camera is None and args.fov is None:
         raise UsageError("--layout needs a camera: pass --camera FILE (or --fov DEGREES).")

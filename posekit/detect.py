@@ -16,6 +16,7 @@ from posekit.detection import Backend, Detection
 from posekit.errors import InvalidInputError
 from posekit.families import Family, get_family, printed_cells
 from posekit.image import GrayImage, to_gray
+from posekit.misread import finer_markers
 from posekit.pose import estimate_pose
 from posekit.refine import refine_quads_many, straighten_corners
 from posekit.validation import check_positive
@@ -82,6 +83,10 @@ class Detector:
         Fit the four sides of each tag for sub-pixel corners (default True). A tag whose fit
         fails keeps the backend's corners (``Detection.refined`` is False); with a distorted
         lens, the apriltag backend's are straightened first (``straighten_corners``).
+    refuse_misread : bool
+        Drop a detection of a weak family (25 bits or fewer) whose quad is better explained by
+        a marker of a finer family: a tag36h11 tag "decoded" as DICT_4X4_1000, say
+        (:func:`posekit.misread.finer_markers`; default True).
     **options
         Backend tuning with the libraries' defaults: apriltag ``decimate=2.0, blur=0.0,
         refine_edges=True, threads=1``, and per family ``max_hamming`` and ``min_margin``
@@ -99,6 +104,7 @@ class Detector:
         tag_size: float | None = None,
         tag_sizes: TagSizes | None = None,
         refine: bool = True,
+        refuse_misread: bool = True,
         **options: Any,
     ) -> None:
         if isinstance(families, (str, Family)):
@@ -124,6 +130,9 @@ class Detector:
         for key, value in (tag_sizes or {}).items():
             self.tag_sizes[key] = check_positive(value, f"tag_sizes[{key!r}]")
         self.refine = bool(refine)
+        self.refuse_misread = bool(refuse_misread)
+        #: What a misread detection may truly be, beyond the predefined dictionaries.
+        self._also = tuple(resolved.values())
         try:
             self._backend = BACKENDS[backend](tuple(resolved.values()), **options)
         except TypeError as exc:
@@ -226,7 +235,11 @@ class Detector:
         camera = self.camera_for(gray.shape[1], gray.shape[0])
         if camera is not None:
             camera.check_image_size(gray.shape[1], gray.shape[0])
-        return Found(gray, self._backend.detect(gray), camera)
+        detections = self._backend.detect(gray)
+        if self.refuse_misread:
+            finer = finer_markers(gray, detections, self._families, self._also)
+            detections = [d for d, truth in zip(detections, finer, strict=True) if truth is None]
+        return Found(gray, detections, camera)
 
     def refine_and_pose(self, found: Sequence[Found]) -> list[list[Detection]]:
         """The second half of :meth:`detect`, for images from :meth:`find_markers`: corners

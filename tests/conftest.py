@@ -215,3 +215,29 @@ def rendered_with_big_image(data: Path, scenes: int, big_after: int) -> Path:
     path = data / "images" / f"{images[big_after].stem}_big.png"
     cv2.imwrite(str(path), cv2.add(big, noise))
     return path
+
+
+def warped_marker(
+    rng: np.random.Generator, dictionary: cv2.aruco.Dictionary, marker_id: int, side: float
+) -> np.ndarray:
+    """One marker as a camera sees it: ``side`` px, turned, tilted up to 60 deg, its corners
+    jittered; blur 0.5-1.5 px, contrast 70-220 gray levels, noise 3."""
+    cells = dictionary.markerSize + 2
+    drawn = cv2.copyMakeBorder(
+        dictionary.generateImageMarker(marker_id, cells * 20), 20, 20, 20, 20,
+        cv2.BORDER_CONSTANT, value=255,
+    )  # fmt: skip
+    edge = drawn.shape[0] - 20
+    square = np.array([[20, 20], [edge, 20], [edge, edge], [20, edge]], np.float32) - 0.5
+    angle = rng.uniform(0.0, 2.0 * np.pi)
+    turn = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    shape = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * side / 2
+    shape[:, 1] *= np.cos(np.radians(rng.uniform(0.0, 60.0)))
+    quad = shape @ turn.T + 100.0 + rng.normal(0.0, side * 0.03, (4, 2))
+    to_image = cv2.getPerspectiveTransform(square, quad.astype(np.float32))
+    image = cv2.warpPerspective(
+        drawn, to_image, (200, 200), flags=cv2.INTER_LINEAR, borderValue=255
+    )
+    black, white = rng.uniform(20, 80), rng.uniform(150, 240)
+    image = cv2.GaussianBlur(black + (white - black) * image / 255.0, (0, 0), rng.uniform(0.5, 1.5))
+    return np.clip(image + rng.normal(0.0, 3.0, image.shape), 0, 255).astype(np.uint8)

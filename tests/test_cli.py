@@ -30,6 +30,7 @@ from tests.conftest import (
     render_layout,
     scene,
     tag_spec,
+    warped_marker,
 )
 
 COMMANDS = ("detect", "annotate", "synth", "eval", "demo")
@@ -580,3 +581,24 @@ def test_bad_images_fail_by_name_and_the_rest_are_written(dataset: Path, tmp_pat
     assert any("huge.png" in w and "more pixels than OpenCV decodes" in w for w in warnings)
     assert {Path(r["image"]).name for r in records(out.read_text())} == {p.name for p in good}
     assert "5 images" in done.stderr
+
+
+def test_keep_misread_keeps_a_finer_marker_decoded_as_a_weak_family(tmp_path: Path) -> None:
+    """tag36h11 tags that OpenCV's DICT_4X4_1000 decodes: refused by default, kept with
+    ``--keep-misread``."""
+    rng = np.random.default_rng(5)
+    tags = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+    opencv = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_1000))
+    folder = tmp_path / "images"
+    folder.mkdir()
+    for marker_id in range(200):
+        image = warped_marker(rng, tags, marker_id, rng.uniform(20, 60))
+        ids = opencv.detectMarkers(image)[1]
+        if ids is not None and len(ids):
+            cv2.imwrite(str(folder / f"tag{marker_id}.png"), image)
+    written = len(list(folder.iterdir()))
+    args = ("detect", folder, "--family", "DICT_4X4_1000", "--backend", "aruco", "--workers", "1")
+    default, kept = run(*args), run(*args, "--keep-misread")
+    assert default.returncode == 0 and kept.returncode == 0, default.stderr + kept.stderr
+    assert written >= 2
+    assert len(records(kept.stdout)) == written and records(default.stdout) == []

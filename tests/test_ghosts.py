@@ -16,6 +16,8 @@ import pytest
 import posekit
 from data_synth.presets import make_scenes
 from data_synth.render import render_scene
+from posekit import misread
+from tests.conftest import warped_marker
 
 WEAK = ("tag16h5", "tag25h9", "tagCircle21h7")
 
@@ -64,3 +66,77 @@ def test_bad_acceptance_options_are_refused() -> None:
     for options in ({"min_margin": -1.0}, {"min_margin": float("nan")}, {"max_hamming": -1}):
         with pytest.raises(posekit.InvalidInputError):
             posekit.Detector("tag16h5", **options)
+
+
+# Misread markers (posekit.misread): a finer marker read on a weak family's coarser grid.
+
+
+def test_a_finer_marker_read_as_a_weak_familys_is_refused() -> None:
+    """tag36h11 and 6x6 markers that OpenCV's DICT_4X4_1000 decodes (a 4x4 grid's cell centres
+    fall on some of their cells, and one such pattern in 16 is a code) are refused; kept with
+    ``refuse_misread=False``. Of these 7, one stays: a 6x6 marker of 23 px whose cells, under
+    blur, read 5 bits off its code on the finer grid, so no finer marker is proposed."""
+    rng = np.random.default_rng(5)
+    images = [
+        warped_marker(rng, cv2.aruco.getPredefinedDictionary(name), marker_id, rng.uniform(20, 60))
+        for name in (cv2.aruco.DICT_APRILTAG_36h11, cv2.aruco.DICT_6X6_250)
+        for marker_id in range(200)
+    ]
+    opencv = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_1000))
+    misread = sum(0 if ids is None else len(ids) for _, ids, _ in map(opencv.detectMarkers, images))
+    kept = posekit.Detector("DICT_4X4_1000", backend="aruco", refine=False, refuse_misread=False)
+    default = posekit.Detector("DICT_4X4_1000", backend="aruco", refine=False)
+    assert misread >= 5
+    assert sum(len(kept.detect(image)) for image in images) == misread
+    assert sum(len(default.detect(image)) for image in images) <= misread // 5
+
+
+@pytest.mark.parametrize(
+    ("family", "dictionary", "count"),
+    [
+        ("DICT_4X4_1000", cv2.aruco.DICT_4X4_1000, 400),
+        ("tag16h5", cv2.aruco.DICT_APRILTAG_16h5, 30),
+        ("DICT_5X5_1000", cv2.aruco.DICT_5X5_1000, 300),
+        ("tag25h9", cv2.aruco.DICT_APRILTAG_25h9, 35),
+    ],
+)
+def test_a_weak_familys_own_markers_are_never_taken_for_finer_ones(
+    family: str, dictionary: int, count: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Read on a finer grid, a true 4x4 marker repeats rows and columns, and some of those
+    readings come within a few bits of a 36-bit code: the images decide, and keep every one
+    (on 2600 markers, the closest a finer marker's image came was 1.23x the own image's
+    residual; the refusal needs 0.8x or less). Accepting on the bits alone would refuse some."""
+    rng = np.random.default_rng(7)
+    drawn = cv2.aruco.getPredefinedDictionary(dictionary)
+    images = [warped_marker(rng, drawn, i, rng.uniform(15, 60)) for i in range(count)]
+    opencv = cv2.aruco.ArucoDetector(drawn)
+    found = [
+        [] if ids is None else sorted(ids.ravel().tolist())
+        for _, ids, _ in map(opencv.detectMarkers, images)
+    ]
+    detector = posekit.Detector(family, backend="aruco", refine=False)
+    assert sum(map(len, found)) >= 0.8 * count
+    assert [sorted(d.id for d in detector.detect(image)) for image in images] == found
+    if family == "DICT_4X4_1000":
+        monkeypatch.setattr(misread, "FINER_FIT", np.inf)  # the bits alone decide
+        on_bits = sum(len(detector.detect(image)) for image in images)
+        assert on_bits < sum(map(len, found))
+
+
+@pytest.mark.realdata
+def test_no_misread_ghosts_on_the_shared_photos(realdata: Path) -> None:
+    """OpenCV's defaults decode 7 DICT_4X4_1000 markers and 4 tag16h5 on the photos, none of
+    which holds one: 6 and 4 of them are tag36h11 tags and 6x6 markers, refused. The one left
+    is a printed symbol, the "fragile" glass on the box in singlemarkersoriginal.jpg, which
+    fits marker 17's image as well as real markers fit their own."""
+    photos = sorted(realdata.glob("*/*.jpg")) + sorted(realdata.glob("*/*.png"))
+    images = [(p.name, cv2.imread(str(p))) for p in photos]
+    for family, expected in (
+        ("DICT_4X4_1000", [("singlemarkersoriginal.jpg", 17)]),
+        ("DICT_4X4_50", [("singlemarkersoriginal.jpg", 17)]),
+        ("tag16h5", []),
+    ):
+        detector = posekit.Detector(family, backend="aruco", refine=False)
+        found = [(name, d.id) for name, image in images for d in detector.detect(image)]
+        assert found == expected, family

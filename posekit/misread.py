@@ -1,0 +1,345 @@
+"""Misread markers: a quad that shows a marker of a finer grid, decoded as a coarser family.
+
+A weak family's decoder reads a quad on its own grid. A marker of a finer grid (a tag36h11 tag,
+a 6x6 ArUco marker) read on a 4x4 marker's grid gives a pattern of cells sampled from its own,
+and one such pattern in 16 is a ``DICT_4X4_1000`` code. The border passes too: the finer
+marker's black border lies under the coarse one's. So ``DICT_4X4_1000`` "finds" tags on the
+tag36h11 photos, and ``tag16h5`` finds them on ChArUco boards.
+
+:func:`finer_markers` asks whether the quad is better explained by a marker of a finer family.
+A cheap bit reading of the quad on each finer grid proposes the nearest code of each finer
+dictionary; the proposal is accepted only when that marker's image, blurred and scaled to the
+quad's gray levels, leaves at most :data:`FINER_FIT` of the residual the claimed marker's
+image leaves. Bits alone cannot decide: a true 4x4 marker read on an 8-cell grid repeats rows
+and columns, and 15 % of them come within a few bits of some 36-bit code. The images can: on
+the finer grid the cell edges fall where the coarse marker has none. ``docs/conventions.md``
+("Ghost tags") gives the measurements.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from functools import lru_cache
+from typing import Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from posekit.detection import Detection
+from posekit.families import FAMILIES, Family, opencv_dictionary
+from posekit.image import GrayImage
+
+__all__ = [
+    "FINER_FIT",
+    "MAX_CHECKED_BITS",
+    "PROPOSAL_BITS",
+    "checks_misreads",
+    "finer_markers",
+]
+
+#: A finer marker is accepted when its image leaves at most this share of the residual the
+#: claimed marker's image leaves (measured: ghosts 0.06-0.73, true markers >= 1.48).
+FINER_FIT = 0.8
+#: A finer reading within this share of its bits of a code is proposed (2 of 36, 3 of 49).
+PROPOSAL_BITS = 1 / 16
+#: Families of at most this many data bits are checked: there a random reading is a code one
+#: time in 20 (DICT_4X4_1000) to 10^4 (tag25h9); with 36 bits it is one in 10^5 or fewer.
+MAX_CHECKED_BITS = 25
+#: The predefined dictionaries a misread marker may truly belong to (the largest of each kind;
+#: the smaller dictionaries of a size are their first codes).
+FINER_FAMILIES = (
+    "DICT_5X5_1000",
+    "DICT_ARUCO_ORIGINAL",
+    "tag25h9",
+    "DICT_6X6_1000",
+    "DICT_ARUCO_MIP_36h12",
+    "tag36h10",
+    "tag36h11",
+    "DICT_7X7_1000",
+)
+#: Pixels across the quad's canonical image, in which the two markers' images are compared.
+_CANONICAL = 48
+#: Blurs (sigma, image pixels) tried for each marker's image; the best is kept.
+_BLURS_PX = (0.0, 0.6, 1.2, 2.0)
+#: Share of a reading's border cells allowed to read white (OpenCV's
+#: ``maxErroneousBitsInBorderRate``).
+_BORDER_ERRORS = 0.35
+#: Gray levels between a reading's border and its light cells below which it reads nothing.
+_MIN_CONTRAST = 10.0
+
+
+def checks_misreads(family: Family) -> bool:
+    """Whether :func:`finer_markers` checks a family's detections: the weak families with a
+    plain layout (a one-cell black border inside the quad) that OpenCV draws.
+
+    Parameters
+    ----------
+    family : Family
+
+    Returns
+    -------
+    bool
+    """
+    drawn = family.opencv is not None or family.dictionary is not None
+    plain = not family.reversed_border and family.total_width - family.width_at_border == 2
+    return drawn and plain and family.data_bits**2 <= MAX_CHECKED_BITS
+
+
+def finer_markers(
+    gray: GrayImage,
+    detections: Sequence[Detection],
+    families: Mapping[str, Family],
+    also: Sequence[Family] = (),
+) -> list[str | None]:
+    """For each detection, the finer family whose marker explains its quad better than the
+    detection's own code does.
+
+    Parameters
+    ----------
+    gray : ndarray
+        The image the detections came from.
+    detections : sequence of Detection
+        Corners in posekit's order and pixel convention.
+    families : mapping
+        Family name -> :class:`Family`, for every detection's family (its code is drawn from
+        the detection's id).
+    also : sequence of Family
+        Further families that may be the truth, such as the detector's own.
+
+    Returns
+    -------
+    list of str or None
+        Per detection, the finer family's name, or None when the detection stands (always
+        None for families :func:`checks_misreads` leaves alone).
+    """
+    found: list[str | None] = [None] * len(detections)
+    groups: dict[str, list[int]] = {}
+    for i, detection in enumerate(detections):
+        if checks_misreads(families[detection.family]):
+            groups.setdefault(detection.family, []).append(i)
+    for name, members in groups.items():
+        family = families[name]
+        quads = np.array([detections[i].corners for i in members], dtype=np.float64)
+        proposals = _proposals(gray, quads, family, tuple(also))
+        for k, candidates in proposals.items():
+            patch, corners = _patch(gray, quads[k])
+            side = float(np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1).mean())
+            canonical = _canonical(patch, corners)
+            # posekit's corner 0 is the family's upright top-left: OpenCV's drawing turned.
+            claimed = _marker_image(family, detections[members[k]].id, family.opencv_turns)
+            own = max(_misfit(canonical, claimed, side), 1e-12)
+            for candidate, marker_id, turn in candidates:
+                # The reading turned ``turn`` times is the code as drawn: the drawing turned.
+                image = _marker_image(candidate, marker_id, -turn)
+                if _misfit(canonical, image, side) <= FINER_FIT * own:
+                    found[members[k]] = candidate.name
+                    break
+    return found
+
+
+def _proposals(
+    gray: GrayImage, quads: npt.NDArray[np.float64], family: Family, also: tuple[Family, ...]
+) -> dict[int, list[tuple[Family, int, int]]]:
+    """Per quad index, the (finer family, its id, turns) of each finer grid on which the quad
+    reads within :data:`PROPOSAL_BITS` of the grid's bits of a finer family's code."""
+    homographies = np.array([_square_to_quad(quad, 1.0, 0.0) for quad in quads])
+    proposals: dict[int, list[tuple[Family, int, int]]] = {}
+    for size, (finer, offsets, codes) in _tables(family, also).items():
+        bits, readable = _read_bits(gray, homographies, size)
+        # (quad and turn, code): the codes' axis last and contiguous is three times faster.
+        apart = np.bitwise_count(np.bitwise_xor(_turns(bits).reshape(-1, 1), codes[None, :]))
+        nearest = apart.argmin(axis=1)
+        distances = apart[np.arange(len(apart)), nearest].reshape(len(quads), 4)
+        turns = distances.argmin(axis=1)
+        distance = distances[np.arange(len(quads)), turns]
+        for k in np.flatnonzero(readable & (distance <= size * size * PROPOSAL_BITS)):
+            turn = int(turns[k])
+            code = int(nearest[4 * k + turn])
+            which = int(np.searchsorted(offsets, code, side="right")) - 1
+            proposals.setdefault(int(k), []).append(
+                (finer[which], code - int(offsets[which]), turn)
+            )
+    return proposals
+
+
+def _drawn(family: Family) -> bool:
+    return (family.opencv is not None or family.dictionary is not None) and (
+        not family.reversed_border
+    )
+
+
+@lru_cache(maxsize=64)
+def _tables(
+    family: Family, also: tuple[Family, ...]
+) -> dict[int, tuple[tuple[Family, ...], npt.NDArray[np.int64], npt.NDArray[np.uint64]]]:
+    """Per grid size finer than the family's: the finer families, where each one's codes
+    start, and all their codes (:func:`_codes`) in one array."""
+    finer: dict[int, list[Family]] = {}
+    for candidate in (*(FAMILIES[name] for name in FINER_FAMILIES), *also):
+        size = candidate.data_bits
+        if size > family.data_bits and _drawn(candidate) and candidate not in finer.get(size, []):
+            finer.setdefault(size, []).append(candidate)
+    tables = {}
+    for size, families in sorted(finer.items()):
+        codes = [_codes(f) for f in families]
+        offsets = np.cumsum([0] + [len(c) for c in codes[:-1]]).astype(np.int64)
+        tables[size] = (tuple(families), offsets, np.concatenate(codes))
+    return tables
+
+
+@lru_cache(maxsize=64)
+def _dictionary(family: Family) -> Any:
+    return opencv_dictionary(family)
+
+
+def _patch(
+    gray: GrayImage, corners: npt.NDArray[np.float64]
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float64]]:
+    """The image around the quad, in float32, and the corners in its coordinates."""
+    low = np.maximum(np.floor(corners.min(axis=0)).astype(int) - 2, 0)
+    high = np.minimum(np.ceil(corners.max(axis=0)).astype(int) + 3, gray.shape[1::-1])
+    patch = np.asarray(gray[low[1] : high[1], low[0] : high[0]], dtype=np.float32)
+    return patch, corners - low
+
+
+def _square_to_quad(
+    corners: npt.NDArray[np.float64], width: float, origin: float
+) -> npt.NDArray[np.float64]:
+    """The homography from the square ``[origin, origin + width]^2`` onto the quad, the
+    square's corner 0 at ``(origin, origin)``."""
+    square = np.array([[0, 0], [width, 0], [width, width], [0, width]], dtype=np.float32)
+    square += np.float32(origin)
+    return np.asarray(
+        cv2.getPerspectiveTransform(square, corners.astype(np.float32)), dtype=np.float64
+    )
+
+
+@lru_cache(maxsize=16)
+def _cell_centres(size: int) -> npt.NDArray[np.float64]:
+    """The centres of a grid of ``size`` data cells and its border on the unit square, row
+    by row: (cells, 3) homogeneous."""
+    centres = (np.arange(size + 2) + 0.5) / (size + 2)
+    u, v = np.meshgrid(centres, centres)
+    return np.stack([u.ravel(), v.ravel(), np.ones(u.size)], axis=1)
+
+
+def _read_bits(
+    gray: GrayImage, homographies: npt.NDArray[np.float64], size: int
+) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.bool_]]:
+    """Quads (the unit square's homographies onto them) read on a grid of ``size`` data
+    cells inside a one-cell border: each cell's centre against the threshold halfway
+    between the border's median gray and the data cells' 90th percentile. Also whether
+    each reading holds: a black border (OpenCV's ``maxErroneousBitsInBorderRate``) and
+    some contrast."""
+    n = size + 2
+    count = len(homographies)
+    mapped = np.matmul(homographies[:, None], _cell_centres(size)[None, :, :, None])[..., 0]
+    xy = (mapped[:, :, :2] / mapped[:, :, 2:]).astype(np.float32).reshape(-1, 1, 2)
+    values = cv2.remap(
+        np.ascontiguousarray(gray),
+        np.ascontiguousarray(xy[:, :, 0]),
+        np.ascontiguousarray(xy[:, :, 1]),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+    cells = np.asarray(values, dtype=np.float64).reshape(count, n, n)
+    border = np.concatenate(
+        [cells[:, 0], cells[:, -1], cells[:, 1:-1, 0], cells[:, 1:-1, -1]], axis=1
+    )
+    data = cells[:, 1:-1, 1:-1].reshape(count, -1)
+    black = np.median(border, axis=1)
+    light = np.percentile(data, 90, axis=1)
+    threshold = (black + light) / 2.0
+    readable = (light - black >= _MIN_CONTRAST) & (
+        np.mean(border > threshold[:, None], axis=1) <= _BORDER_ERRORS
+    )
+    bits = (data > threshold[:, None]).astype(np.uint8).reshape(count, size, size)
+    return bits, readable
+
+
+def _turns(bits: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint64]:
+    """Readings ``(quads, size, size)`` in their four turns (``np.rot90``), each as one
+    integer (:func:`_weights`): ``(quads, 4)``."""
+    count, size = len(bits), bits.shape[1]
+    turned = np.stack([np.rot90(bits, k, axes=(1, 2)) for k in range(4)], axis=1)
+    integers: npt.NDArray[np.uint64] = turned.reshape(count, 4, size * size).astype(
+        np.uint64
+    ) @ _weights(size)
+    return integers
+
+
+@lru_cache(maxsize=8)
+def _weights(size: int) -> npt.NDArray[np.uint64]:
+    """Cells read row by row to one integer, the first cell the most significant bit."""
+    return np.array([1 << (size * size - 1 - i) for i in range(size * size)], dtype=np.uint64)
+
+
+@lru_cache(maxsize=64)
+def _codes(family: Family) -> npt.NDArray[np.uint64]:
+    """Each code of the family as drawn, as an integer (:func:`_weights`). OpenCV packs a
+    code's cells row by row, eight to a byte, the last byte's cells in its low bits; its
+    ``bytesList`` holds each code's four turns one after the other (the array's shape,
+    ``(codes, bytes, 4)``, is not its layout)."""
+    size = family.data_bits
+    full, rest = divmod(size * size, 8)
+    listed = np.asarray(_dictionary(family).bytesList)
+    packed = listed.reshape(len(listed), 4, -1)[:, 0, :]  # each code as drawn
+    bits = np.unpackbits(packed[:, :full], axis=1)
+    if rest:
+        last = np.unpackbits(packed[:, full : full + 1], axis=1)[:, 8 - rest :]
+        bits = np.concatenate([bits, last], axis=1)
+    codes: npt.NDArray[np.uint64] = bits.astype(np.uint64) @ _weights(size)
+    return codes
+
+
+def _canonical(
+    patch: npt.NDArray[np.float32], corners: npt.NDArray[np.float64]
+) -> npt.NDArray[np.float64]:
+    """The quad resampled onto a square of ``_CANONICAL`` pixels, corner 0 top-left."""
+    # Pixel centres on integers: the square's edges at -0.5 and _CANONICAL - 0.5.
+    to_square = np.linalg.inv(_square_to_quad(corners, float(_CANONICAL), -0.5))
+    warped = cv2.warpPerspective(
+        patch,
+        to_square,
+        (_CANONICAL, _CANONICAL),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+    return np.asarray(warped, dtype=np.float64)
+
+
+@lru_cache(maxsize=256)
+def _marker_image_cached(family: Family, marker_id: int, turns: int) -> bytes:
+    cells = family.width_at_border
+    drawn = cv2.aruco.generateImageMarker(_dictionary(family), marker_id, cells * _CANONICAL)
+    image = cv2.resize(
+        drawn.astype(np.float32), (_CANONICAL, _CANONICAL), interpolation=cv2.INTER_AREA
+    )
+    return np.ascontiguousarray(np.rot90(image, turns), dtype=np.float64).tobytes()
+
+
+def _marker_image(family: Family, marker_id: int, turns: int) -> npt.NDArray[np.float64]:
+    """The marker's image (OpenCV's drawing, black border to black border) on the canonical
+    square, turned ``turns`` quarter turns (``np.rot90``)."""
+    flat = np.frombuffer(_marker_image_cached(family, int(marker_id), turns % 4), dtype=np.float64)
+    return flat.reshape(_CANONICAL, _CANONICAL)
+
+
+def _misfit(
+    canonical: npt.NDArray[np.float64], image: npt.NDArray[np.float64], side_px: float
+) -> float:
+    """The least residual of the canonical quad against a marker's image blurred by any of
+    ``_BLURS_PX``, its gray levels fitted (gain and offset)."""
+    target = canonical.ravel()
+    target = target - target.mean()
+    best = np.inf
+    scale = _CANONICAL / max(side_px, 1e-9)
+    for sigma_px in _BLURS_PX:
+        sigma = sigma_px * scale
+        blurred = cv2.GaussianBlur(image, (0, 0), sigma) if sigma > 0.05 else image
+        model = blurred.ravel() - blurred.mean()
+        power = float(model @ model)
+        gain = float(model @ target) / power if power > 0 else 0.0
+        best = min(best, float(target @ target) - gain * float(model @ target))
+    return best
