@@ -11,7 +11,7 @@ A cheap bit reading of the quad on each finer grid proposes the nearest code of 
 dictionary; the proposal is accepted only when that marker's image, blurred and scaled to the
 quad's gray levels, leaves at most :data:`FINER_FIT` of the residual the claimed marker's
 image leaves. Bits alone cannot decide: a true 4x4 marker read on an 8-cell grid repeats rows
-and columns, and 15 % of them come within a few bits of some 36-bit code. The images can: on
+and columns, and 3-15 % of them come within 2-3 bits of some 36-bit code. The images can: on
 the finer grid the cell edges fall where the coarse marker has none. ``docs/conventions.md``
 ("Ghost tags") gives the measurements.
 """
@@ -39,12 +39,13 @@ __all__ = [
 ]
 
 #: A finer marker is accepted when its image leaves at most this share of the residual the
-#: claimed marker's image leaves (measured: ghosts 0.06-0.73, true markers >= 1.48).
+#: claimed marker's image leaves (measured: ghosts 0.05-0.85, 39 of 40 at or below 0.8;
+#: true markers 1.23 and up).
 FINER_FIT = 0.8
 #: A finer reading within this share of its bits of a code is proposed (2 of 36, 3 of 49).
 PROPOSAL_BITS = 1 / 16
 #: Families of at most this many data bits are checked: there a random reading is a code one
-#: time in 20 (DICT_4X4_1000) to 10^4 (tag25h9); with 36 bits it is one in 10^5 or fewer.
+#: time in 16 (DICT_4X4_1000) to 10^4 (tag25h9); with 36 bits, one in 2x10^4 or fewer.
 MAX_CHECKED_BITS = 25
 #: The predefined dictionaries a misread marker may truly belong to (the largest of each kind;
 #: the smaller dictionaries of a size are their first codes).
@@ -81,9 +82,8 @@ def checks_misreads(family: Family) -> bool:
     -------
     bool
     """
-    drawn = family.opencv is not None or family.dictionary is not None
-    plain = not family.reversed_border and family.total_width - family.width_at_border == 2
-    return drawn and plain and family.data_bits**2 <= MAX_CHECKED_BITS
+    plain = family.total_width - family.width_at_border == 2
+    return _drawn(family) and plain and family.data_bits**2 <= MAX_CHECKED_BITS
 
 
 def finer_markers(
@@ -164,6 +164,7 @@ def _proposals(
 
 
 def _drawn(family: Family) -> bool:
+    """Whether OpenCV draws the family's markers (the classic layouts, not AprilTag 3's)."""
     return (family.opencv is not None or family.dictionary is not None) and (
         not family.reversed_border
     )
@@ -330,7 +331,7 @@ def _misfit(
     canonical: npt.NDArray[np.float64], image: npt.NDArray[np.float64], side_px: float
 ) -> float:
     """The least residual of the canonical quad against a marker's image blurred by any of
-    ``_BLURS_PX``, its gray levels fitted (gain and offset)."""
+    ``_BLURS_PX``, its gray levels fitted (a gain of at least 0, and an offset)."""
     target = canonical.ravel()
     target = target - target.mean()
     best = np.inf
@@ -339,7 +340,8 @@ def _misfit(
         sigma = sigma_px * scale
         blurred = cv2.GaussianBlur(image, (0, 0), sigma) if sigma > 0.05 else image
         model = blurred.ravel() - blurred.mean()
-        power = float(model @ model)
-        gain = float(model @ target) / power if power > 0 else 0.0
-        best = min(best, float(target @ target) - gain * float(model @ target))
+        power, along = float(model @ model), float(model @ target)
+        # A negative gain would fit the marker's negative: the residual is then the target's.
+        gain = max(along, 0.0) / power if power > 0 else 0.0
+        best = min(best, float(target @ target) - gain * along)
     return best
