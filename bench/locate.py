@@ -1,7 +1,8 @@
 """Camera pose from several tags (``posekit.locate_camera``) and body orientation from tag
 positions (``posekit.body_orientation``), on rendered scenes, against single tags in the same run.
 
-Run: ``.venv/bin/python bench/locate.py [--scenes 40] [--noise-renders 200] [--board-scenes 200]``
+Run: ``.venv/bin/python bench/locate.py [--scenes 40] [--noise-renders 200] [--board-scenes 200]
+[--blur-first] [--only-boards]``
 
 1. Boards of 4-12 tags on a wall, random camera poses: median rotation and position error of
    the joint pose against the best single tag of the same image (the one nearest the truth,
@@ -65,6 +66,10 @@ def random_camera(rng: np.random.Generator) -> Transform:
     return Transform(R, -R[:, 2] * rng.uniform(2.0, 3.5))
 
 
+#: Whether the renders blur before the pixels integrate (``--blur-first``).
+BLUR_FIRST = [False]
+
+
 def render(
     layout: Layout, cam2world: Transform, seed: int, moved: dict[int, np.ndarray] | None = None
 ) -> tuple[np.ndarray, posekit.Camera]:
@@ -76,7 +81,16 @@ def render(
         shift = (moved or {}).get(t.id, np.zeros(3))
         tag2cam = world2cam * Transform(t.tag2world.R, t.tag2world.t + shift)
         specs.append(TagSpec(t.family, t.id, t.size, as_mat3(tag2cam.R), as_vec3(tag2cam.t)))
-    spec = SceneSpec(1280, 720, CAMERA, tuple(specs), seed=seed, blur_sigma=0.8, noise_sigma=3.0)
+    spec = SceneSpec(
+        1280,
+        720,
+        CAMERA,
+        tuple(specs),
+        seed=seed,
+        blur_sigma=0.8,
+        noise_sigma=3.0,
+        blur_first=BLUR_FIRST[0],
+    )
     image, _ = render_scene(spec)
     return image, spec.camera_model()
 
@@ -283,7 +297,19 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=40)
     parser.add_argument("--noise-renders", type=int, default=200)
     parser.add_argument("--board-scenes", type=int, default=200)
+    parser.add_argument(
+        "--blur-first",
+        action="store_true",
+        help="render with SceneSpec.blur_first (the lens blurs before the pixels integrate)",
+    )
+    parser.add_argument(
+        "--only-boards", action="store_true", help="run case 5 alone (the board coverage)"
+    )
     args = parser.parse_args()
+    BLUR_FIRST[0] = args.blur_first
+    if args.only_boards:
+        small_boards(args.board_scenes)
+        return
     boards(args.scenes)
     moved_tag(args.scenes)
     covariance(args.noise_renders)

@@ -9,11 +9,20 @@ homography, and looked up in the tag's cells. Texture coordinates are edge-based
 cell ``k`` spans ``[k, k + 1]`` cell widths, so the detection corners lie on cell edges, never
 on cell centres. Pixel centres are on integer coordinates (OpenCV's convention,
 ``docs/conventions.md``).
+
+Blur: by default the rendered pixels are blurred (``cv2.GaussianBlur``). That is a discrete
+convolution of a signal that is not band-limited, so an edge's blurred profile depends on
+where the edge falls within its pixel: an edge along a pixel row or column is fitted up to
+0.03 px off at blur 0.6-0.8 (0.014 px at 1.5), periodically with its sub-pixel phase; tilted
+edges sweep every phase and average it out. A lens blurs before the pixels integrate, and
+``SceneSpec.blur_first`` renders that way (:func:`_blurred_first`; the same fronto edge is
+then within 0.004 px at every phase), at about three times the cost. The presets, and the
+thresholds in tests/regression, still use the default.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -253,6 +262,60 @@ def _truth(spec: SceneSpec, camera: Camera, tag: TagSpec) -> TagTruth:
     )
 
 
+#: Pixels per output pixel (each way) of the scene ``blur_first`` blurs.
+BLUR_FIRST_SCALE = 4
+
+
+def _draw(image: FloatArray, spec: SceneSpec, camera: Camera, rng: np.random.Generator) -> None:
+    """The tags (far ones first, so that nearer ones are drawn over them) and occluders."""
+    for i in sorted(range(len(spec.tags)), key=lambda i: -spec.tags[i].t[2]):
+        _render_tag(image, spec, camera, spec.tags[i], rng)
+    for occ in spec.occluders:
+        poly = np.round(np.array(occ.polygon) * 16).astype(np.int32).reshape(-1, 1, 2)
+        cv2.fillPoly(image, [poly], color=float(occ.gray), lineType=cv2.LINE_AA, shift=4)
+
+
+def _blurred_first(background: FloatArray, spec: SceneSpec, rng: np.random.Generator) -> FloatArray:
+    """The scene drawn on a grid ``BLUR_FIRST_SCALE`` times finer (the background repeated
+    onto it), blurred there by ``blur_sigma`` output pixels, and area-averaged back: the lens
+    blurs, then the pixels integrate. Blurring the output pixels instead (the default) is a
+    discrete convolution of a signal that is not band-limited, and moves an edge along a
+    pixel row by up to 0.03 px (blur 0.6-0.8) with its sub-pixel phase."""
+    k = BLUR_FIRST_SCALE
+    cam = spec.camera
+    # Output pixel centre x is the fine grid's k x + (k - 1) / 2 (centres on integers).
+    fine = replace(
+        spec,
+        width=spec.width * k,
+        height=spec.height * k,
+        camera=replace(
+            cam,
+            fx=cam.fx * k,
+            fy=cam.fy * k,
+            cx=cam.cx * k + (k - 1) / 2.0,
+            cy=cam.cy * k + (k - 1) / 2.0,
+        ),
+        supersample=max(1, spec.supersample // 2),
+        occluders=tuple(
+            replace(
+                o,
+                polygon=tuple((x * k + (k - 1) / 2.0, y * k + (k - 1) / 2.0) for x, y in o.polygon),
+            )
+            for o in spec.occluders
+        ),
+    )
+    image = np.repeat(np.repeat(background, k, axis=0), k, axis=1)
+    _draw(image, fine, fine.camera_model(), rng)
+    scene = image.astype(np.float32)
+    if spec.blur_sigma > 0:
+        scene = np.asarray(
+            cv2.GaussianBlur(scene, (0, 0), spec.blur_sigma * k, borderType=cv2.BORDER_REFLECT),
+            dtype=np.float32,
+        )
+    small = cv2.resize(scene, (spec.width, spec.height), interpolation=cv2.INTER_AREA)
+    return np.asarray(small, dtype=np.float64)
+
+
 def render_scene(spec: SceneSpec) -> tuple[npt.NDArray[np.uint8], list[TagTruth]]:
     """Render ``spec``: the 8-bit gray image and the ground truth of each tag.
 
@@ -261,20 +324,17 @@ def render_scene(spec: SceneSpec) -> tuple[npt.NDArray[np.uint8], list[TagTruth]
     rng = np.random.default_rng(spec.seed)
     camera = spec.camera_model()
     image = _background(spec, rng)
-    # Far tags first, so that nearer ones are drawn over them.
-    order = sorted(range(len(spec.tags)), key=lambda i: -spec.tags[i].t[2])
-    for i in order:
-        _render_tag(image, spec, camera, spec.tags[i], rng)
-    for occ in spec.occluders:
-        poly = np.round(np.array(occ.polygon) * 16).astype(np.int32).reshape(-1, 1, 2)
-        cv2.fillPoly(image, [poly], color=float(occ.gray), lineType=cv2.LINE_AA, shift=4)
+    if spec.blur_first:
+        image = _blurred_first(image, spec, rng)
+    else:
+        _draw(image, spec, camera, rng)
     if spec.lighting_gradient or spec.gain != 1.0:
         ramp = (
             np.linspace(-0.5, 0.5, spec.width)[None, :]
             + np.linspace(-0.25, 0.25, spec.height)[:, None]
         )
         image *= spec.gain * (1.0 + spec.lighting_gradient * ramp)
-    if spec.blur_sigma > 0:
+    if spec.blur_sigma > 0 and not spec.blur_first:
         image = np.asarray(
             cv2.GaussianBlur(image, (0, 0), spec.blur_sigma, borderType=cv2.BORDER_REFLECT),
             dtype=np.float64,

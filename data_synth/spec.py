@@ -103,6 +103,10 @@ class SceneSpec:
     black: float = 20.0
     white: float = 235.0
     occluders: tuple[Occluder, ...] = field(default_factory=tuple)
+    #: Blur the scene before the pixels integrate it, as a lens does (``render_scene``); the
+    #: default blurs the rendered pixels, which moves an edge along a pixel row by up to
+    #: 0.03 px with its sub-pixel phase (``data_synth.render``, "Blur").
+    blur_first: bool = False
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), sort_keys=True)

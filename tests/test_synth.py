@@ -11,12 +11,14 @@ from typing import Any
 import numpy as np
 import pytest
 
+import posekit
 from data_synth.dataset import dataset_specs, read_truth, write_dataset
 from data_synth.evaluate import evaluate_scenes
 from data_synth.presets import PRESETS, make_scene
 from data_synth.render import render_scene
 from data_synth.spec import CameraSpec, SceneSpec, TagSpec
 from posekit.errors import PosekitError
+from tests.conftest import tag_spec
 
 FACING = ((1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0))  # tag up = image up
 
@@ -309,3 +311,34 @@ def test_corner_chi2_measures_corner_errors_against_their_covariance() -> None:
     expected = shift @ np.linalg.solve(det.corner_covariance, shift) / 8
     assert corner_chi2(Match(truth, moved), camera) == pytest.approx(expected, rel=1e-9)
     assert np.isnan(corner_chi2(Match(truth, None), camera))
+
+
+def _fronto_edge_errors(blur_first: bool) -> list[float]:
+    """The fitted right side of a fronto tag (18 px cells, blur 0.6, no noise) against the
+    truth, the tag moved by 0, 0.2, ..., 0.8 px across the pixel grid."""
+    detector = posekit.Detector("tag36h11")
+    errors = []
+    for step in range(5):
+        tag = tag_spec(
+            distance=1.0, tilt_deg=(0.0, 0.0), spin_deg=0.0, offset=(0.2 * step / 900, 0)
+        )
+        spec = SceneSpec(
+            1280, 720, CameraSpec(900.0, 900.0, 639.5, 359.5), (tag,),
+            seed=1, blur_sigma=0.6, noise_sigma=0.0, blur_first=blur_first,
+        )  # fmt: skip
+        image, truths = render_scene(spec)
+        corners = detector.detect(image)[0].corners
+        top, bottom = truths[0].corners[1], truths[0].corners[2]  # the right side, TR to BR
+        along = (bottom - top) / np.linalg.norm(bottom - top)
+        normal = np.array([along[1], -along[0]])
+        errors.append(float(normal @ ((corners[1] + corners[2]) - (top + bottom)) / 2.0))
+    return errors
+
+
+def test_blurring_before_the_pixels_leaves_an_edge_where_it_is() -> None:
+    """Blurring the rendered pixels (the default) moves an edge along a pixel column by up to
+    0.03 px with its sub-pixel phase; ``blur_first`` blurs the scene, as a lens does, and the
+    edge stays within 0.004 px of the truth at every phase (the edge fit itself is within
+    0.001 px on an analytic image of the same edge)."""
+    assert max(map(abs, _fronto_edge_errors(blur_first=True))) < 0.006
+    assert max(map(abs, _fronto_edge_errors(blur_first=False))) > 0.02
