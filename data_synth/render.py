@@ -16,7 +16,7 @@ where the edge falls within its pixel: an edge along a pixel row or column is fi
 0.03 px off at blur 0.6-0.8 (0.014 px at 1.5), periodically with its sub-pixel phase; tilted
 edges sweep every phase and average it out. A lens blurs before the pixels integrate, and
 ``SceneSpec.blur_first`` renders that way (:func:`_blurred_first`; the same fronto edge is
-then within 0.004 px at every phase), at about three times the cost. The presets, and the
+then within 0.004 px at every phase), at the same cost. The presets, and the
 thresholds in tests/regression, still use the default.
 """
 
@@ -295,7 +295,8 @@ def _blurred_first(background: FloatArray, spec: SceneSpec, rng: np.random.Gener
             cx=cam.cx * k + (k - 1) / 2.0,
             cy=cam.cy * k + (k - 1) / 2.0,
         ),
-        supersample=max(1, spec.supersample // 2),
+        # As many samples per output pixel as the default: one per fine pixel for 4.
+        supersample=max(1, spec.supersample // k),
         occluders=tuple(
             replace(
                 o,
