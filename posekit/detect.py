@@ -131,8 +131,6 @@ class Detector:
             self.tag_sizes[key] = check_positive(value, f"tag_sizes[{key!r}]")
         self.refine = bool(refine)
         self.refuse_misread = bool(refuse_misread)
-        #: What a misread detection may truly be, beyond the predefined dictionaries.
-        self._also = tuple(resolved.values())
         try:
             self._backend = BACKENDS[backend](tuple(resolved.values()), **options)
         except TypeError as exc:
@@ -237,7 +235,9 @@ class Detector:
             camera.check_image_size(gray.shape[1], gray.shape[0])
         detections = self._backend.detect(gray)
         if self.refuse_misread:
-            finer = finer_markers(gray, detections, self._families, self._also)
+            # What a misread detection may truly be: the predefined dictionaries and ours.
+            also = tuple(self._families.values())
+            finer = finer_markers(gray, detections, self._families, also)
             detections = [d for d, truth in zip(detections, finer, strict=True) if truth is None]
         return Found(gray, detections, camera)
 

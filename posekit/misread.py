@@ -27,8 +27,9 @@ import numpy as np
 import numpy.typing as npt
 
 from posekit.detection import Detection
-from posekit.families import FAMILIES, Family, opencv_dictionary
+from posekit.families import FAMILIES, Family, opencv_dictionary, printed_cells
 from posekit.image import GrayImage
+from posekit.refine import square_homographies
 
 __all__ = [
     "FINER_FIT",
@@ -126,12 +127,13 @@ def finer_markers(
             patch, corners = _patch(gray, quads[k])
             side = float(np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1).mean())
             canonical = _canonical(patch, corners)
-            # posekit's corner 0 is the family's upright top-left: OpenCV's drawing turned.
-            claimed = _marker_image(family, detections[members[k]].id, family.opencv_turns)
+            # posekit's corner 0 is the family's upright top-left.
+            claimed = _marker_image(family, detections[members[k]].id, 0)
             own = max(_misfit(canonical, claimed, side), 1e-12)
             for candidate, marker_id, turn in candidates:
-                # The reading turned ``turn`` times is the code as drawn: the drawing turned.
-                image = _marker_image(candidate, marker_id, -turn)
+                # The reading turned ``turn`` times is the code as OpenCV draws it, which is
+                # the upright marker turned ``opencv_turns`` times.
+                image = _marker_image(candidate, marker_id, -turn - candidate.opencv_turns)
                 if _misfit(canonical, image, side) <= FINER_FIT * own:
                     found[members[k]] = candidate.name
                     break
@@ -143,7 +145,7 @@ def _proposals(
 ) -> dict[int, list[tuple[Family, int, int]]]:
     """Per quad index, the (finer family, its id, turns) of each finer grid on which the quad
     reads within :data:`PROPOSAL_BITS` of the grid's bits of a finer family's code."""
-    homographies = np.array([_square_to_quad(quad, 1.0, 0.0) for quad in quads])
+    homographies = square_homographies(quads)
     proposals: dict[int, list[tuple[Family, int, int]]] = {}
     for size, (finer, offsets, codes) in _tables(family, also).items():
         bits, readable = _read_bits(gray, homographies, size)
@@ -202,18 +204,6 @@ def _patch(
     high = np.minimum(np.ceil(corners.max(axis=0)).astype(int) + 3, gray.shape[1::-1])
     patch = np.asarray(gray[low[1] : high[1], low[0] : high[0]], dtype=np.float32)
     return patch, corners - low
-
-
-def _square_to_quad(
-    corners: npt.NDArray[np.float64], width: float, origin: float
-) -> npt.NDArray[np.float64]:
-    """The homography from the square ``[origin, origin + width]^2`` onto the quad, the
-    square's corner 0 at ``(origin, origin)``."""
-    square = np.array([[0, 0], [width, 0], [width, width], [0, width]], dtype=np.float32)
-    square += np.float32(origin)
-    return np.asarray(
-        cv2.getPerspectiveTransform(square, corners.astype(np.float32)), dtype=np.float64
-    )
 
 
 @lru_cache(maxsize=16)
@@ -299,7 +289,8 @@ def _canonical(
 ) -> npt.NDArray[np.float64]:
     """The quad resampled onto a square of ``_CANONICAL`` pixels, corner 0 top-left."""
     # Pixel centres on integers: the square's edges at -0.5 and _CANONICAL - 0.5.
-    to_square = np.linalg.inv(_square_to_quad(corners, float(_CANONICAL), -0.5))
+    to_unit = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, _CANONICAL]]) / _CANONICAL
+    to_square = np.linalg.inv(square_homographies(corners[None])[0] @ to_unit)
     warped = cv2.warpPerspective(
         patch,
         to_square,
@@ -312,16 +303,18 @@ def _canonical(
 
 @lru_cache(maxsize=256)
 def _marker_image_cached(family: Family, marker_id: int, turns: int) -> bytes:
-    cells = family.width_at_border
-    drawn = cv2.aruco.generateImageMarker(_dictionary(family), marker_id, cells * _CANONICAL)
-    image = cv2.resize(
-        drawn.astype(np.float32), (_CANONICAL, _CANONICAL), interpolation=cv2.INTER_AREA
-    )
+    pad = (family.total_width - family.width_at_border) // 2
+    cells = printed_cells(family, marker_id)
+    assert cells is not None  # checks_misreads and _drawn admit drawn families only
+    square = cells[pad : cells.shape[0] - pad, pad : cells.shape[1] - pad]
+    block = np.ones((_CANONICAL, _CANONICAL), dtype=np.float32)
+    drawn = np.kron(square.astype(np.float32) * np.float32(255.0), block)
+    image = cv2.resize(drawn, (_CANONICAL, _CANONICAL), interpolation=cv2.INTER_AREA)
     return np.ascontiguousarray(np.rot90(image, turns), dtype=np.float64).tobytes()
 
 
 def _marker_image(family: Family, marker_id: int, turns: int) -> npt.NDArray[np.float64]:
-    """The marker's image (OpenCV's drawing, black border to black border) on the canonical
+    """The marker upright (``printed_cells``, black border to black border) on the canonical
     square, turned ``turns`` quarter turns (``np.rot90``)."""
     flat = np.frombuffer(_marker_image_cached(family, int(marker_id), turns % 4), dtype=np.float64)
     return flat.reshape(_CANONICAL, _CANONICAL)

@@ -47,7 +47,14 @@ from posekit.camera import Camera, corners_jacobian
 from posekit.errors import InvalidInputError
 from posekit.validation import FloatArray
 
-__all__ = ["EdgeFit", "refine_corners", "refine_quads", "refine_quads_many", "straighten_corners"]
+__all__ = [
+    "EdgeFit",
+    "refine_corners",
+    "refine_quads",
+    "refine_quads_many",
+    "square_homographies",
+    "straighten_corners",
+]
 
 _F = np.float32
 Float32Array = npt.NDArray[np.float32]
@@ -989,7 +996,7 @@ def _known_steps(
     q = np.roll(ideal, -1, axis=1).reshape(-1, 2)
     length = np.linalg.norm(q - p, axis=1)
     sigma = (blur / np.maximum(length, 1e-9))[e]
-    H = _homographies(ideal)
+    H = square_homographies(ideal)
     # Which cell along the side a pixel faces, from its place on the tag (through the
     # homography): a tilted tag's cells shrink along its sides towards the far corner, and
     # their boundaries run along the neighbouring sides, not square to this one. At 55-60
@@ -997,7 +1004,6 @@ def _known_steps(
     # off. Where the two differ by less than PERSPECTIVE_CELLS everywhere on a tag, the place
     # along the side is kept: below that the homography's place (from the detector's
     # corners) moved `far` tags' errors both ways; above it every measure improved.
-    facing = pos.copy()
     mine = known[tag]  # only the modelled tags' pixels use their cells
     try:
         to_tag = np.linalg.inv(H)
@@ -1012,20 +1018,20 @@ def _known_steps(
     on_tag = np.choose(side[mine], [u, v, 1.0 - u, 1.0 - v])
     off_cells = np.zeros(T)
     np.maximum.at(off_cells, tag[mine], np.abs(on_tag - pos[mine]) * across[tag[mine]])
-    facing[mine] = np.where((off_cells > PERSPECTIVE_CELLS)[tag[mine]], on_tag, pos[mine])
+    at = np.where((off_cells > PERSPECTIVE_CELLS)[tag[mine]], on_tag, pos[mine])
     # The cells' whiteness along the side, blurred: a sum of blurred steps, one at each cell
     # boundary where the whiteness changes, for the modelled tags' pixels.
     bits = np.zeros(len(e))
     t_m = tag[mine]
     steps = np.diff(rows[t_m, side[mine]], axis=1, prepend=0.0, append=0.0)  # (P_m, W + 1)
-    at, blurred = facing[mine], sigma[mine]
+    blurred = sigma[mine]
     whiteness = np.zeros(len(t_m))
     for j in range(steps.shape[1]):
         whiteness += steps[:, j] * ndtr((at - j / across[t_m]) / blurred)
     bits[mine] = whiteness
     # The border's inner square (one cell in) and the quiet zone's outer one, through each
     # tag's homography from the unit square.
-    inner_sq = _apply(H, _UNIT_SQUARE + _INWARD / across[:, None, None])
+    inner_sq = _inner_square(H, across)
     outer_sq = _apply(H, _UNIT_SQUARE - _INWARD * (quiet / across)[:, None, None])
     inward = -outward.reshape(-1, 4, 2)
 
@@ -1049,9 +1055,15 @@ def _border_depth(ideal: FloatArray, across: FloatArray, inward: FloatArray) -> 
     inner square (one cell in, through the quad's homography; ``across`` (T,) cells from side
     to side; ``inward`` (T, 4, 2) the sides' unit normals into the quad)."""
     with np.errstate(divide="ignore", invalid="ignore"):  # NaN for a degenerate quad
-        inner = _apply(_homographies(ideal), _UNIT_SQUARE + _INWARD / across[:, None, None])
+        inner = _inner_square(square_homographies(ideal), across)
         out: FloatArray = np.minimum(*_side_depths(inner, ideal, inward))
     return out
+
+
+def _inner_square(H: FloatArray, across: FloatArray) -> FloatArray:
+    """(T, 4, 2): the corners of the border's inner square, one cell in from each quad's
+    corners, through its homography from the unit square (``across`` (T,) cells)."""
+    return _apply(H, _UNIT_SQUARE + _INWARD / across[:, None, None])
 
 
 def _side_depths(
@@ -1071,9 +1083,18 @@ _UNIT_SQUARE = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
 _INWARD = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
 
 
-def _homographies(corners: FloatArray) -> FloatArray:
+def square_homographies(corners: FloatArray) -> FloatArray:
     """(T, 3, 3): the maps from the unit square's corners (0, 0), (1, 0), (1, 1), (0, 1) to
-    each quad's four corners (T, 4, 2)."""
+    each quad's four corners (T, 4, 2); least squares for a degenerate quad.
+
+    Parameters
+    ----------
+    corners : ndarray, shape (T, 4, 2)
+
+    Returns
+    -------
+    ndarray, shape (T, 3, 3)
+    """
     T = len(corners)
     x = np.array([0.0, 1.0, 1.0, 0.0])
     y = np.array([0.0, 0.0, 1.0, 1.0])
