@@ -9,6 +9,7 @@ from typing import Any
 from posekit.batch import ENGINES, DetectorConfig, warn_stderr
 from posekit.camera import Camera
 from posekit.camera_files import load_tree
+from posekit.detect import REFINE_MODES
 from posekit.errors import InvalidInputError, UsageError
 from posekit.families import DICTIONARY_SUFFIXES, Family
 from posekit.layout import Layout
@@ -82,9 +83,17 @@ def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
         "as DICT_4X4_1000 (refused by default)",
     )
     parser.add_argument(
+        "--refine",
+        choices=REFINE_MODES,
+        default="edges",
+        help="corner refinement: edges (fit each tag's four sides; the default), template "
+        "(then also fit each small tag's whole printed image, cells under 6 px: corners about "
+        "half as far off, at a few ms a tag), none (the backend's corners)",
+    )
+    parser.add_argument(
         "--no-refine",
         action="store_true",
-        help="keep the backend's corners (no sub-pixel edge fit)",
+        help="the same as --refine none",
     )
     parser.add_argument(
         "--workers",
@@ -206,7 +215,7 @@ def detector_config(args: argparse.Namespace) -> DetectorConfig:
         hfov_deg=args.fov,
         tag_size=args.tag_size,
         tag_sizes=sizes or None,
-        refine=not args.no_refine,
+        refine="none" if args.no_refine else args.refine,
         options=options,
         layout=layout,
     )

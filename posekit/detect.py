@@ -19,15 +19,19 @@ from posekit.image import GrayImage, to_gray
 from posekit.misread import finer_markers
 from posekit.pose import estimate_pose
 from posekit.refine import refine_quads_many, straighten_corners
+from posekit.template import TEMPLATE_MAX_CELL_PX, fit_templates, quad_cell_px
 from posekit.validation import check_positive
 
-__all__ = ["BACKENDS", "Detector", "Found", "TagSizes", "detect"]
+__all__ = ["BACKENDS", "REFINE_MODES", "Detector", "Found", "TagSizes", "detect"]
 
 #: Backend name -> factory(families, **options). A table, not an if-chain.
 BACKENDS: dict[str, Callable[..., Backend]] = {
     "apriltag": AprilTagBackend,
     "aruco": ArucoBackend,
 }
+
+#: How ``Detector`` refines corners (its ``refine``).
+REFINE_MODES = ("edges", "template", "none")
 
 #: Tag sizes by id, or by (family, id); see ``Detector``.
 TagSizes = Mapping[Any, float]
@@ -79,10 +83,14 @@ class Detector:
         Side of the detection square in metres, for ids without an entry in ``tag_sizes``.
     tag_sizes : mapping, optional
         Size per id (``{3: 0.08}``) or per ``(family, id)``.
-    refine : bool
-        Fit the four sides of each tag for sub-pixel corners (default True). A tag whose fit
-        fails keeps the backend's corners (``Detection.refined`` is False); with a distorted
-        lens, the apriltag backend's are straightened first (``straighten_corners``).
+    refine : bool or {"edges", "template", "none"}
+        ``"edges"`` (or True, the default): fit the four sides of each tag for sub-pixel
+        corners (``posekit.refine``). A tag whose fit fails keeps the backend's corners
+        (``Detection.refined`` is False); with a distorted lens, the apriltag backend's are
+        straightened first (``straighten_corners``). ``"template"``: then also fit each small
+        tag's whole printed image to its pixels (``posekit.template``; cells under
+        ``TEMPLATE_MAX_CELL_PX``), for corners about half as far off on small tags, at a few
+        milliseconds a tag. ``"none"`` (or False): the backend's corners.
     refuse_misread : bool
         Drop a detection of a weak family (25 bits or fewer) whose quad is better explained by
         a marker of a finer family: a tag36h11 tag "decoded" as DICT_4X4_1000, say
@@ -103,7 +111,7 @@ class Detector:
         hfov_deg: float | None = None,
         tag_size: float | None = None,
         tag_sizes: TagSizes | None = None,
-        refine: bool = True,
+        refine: bool | str = True,
         refuse_misread: bool = True,
         **options: Any,
     ) -> None:
@@ -129,7 +137,16 @@ class Detector:
         self.tag_sizes: dict[Any, float] = {}
         for key, value in (tag_sizes or {}).items():
             self.tag_sizes[key] = check_positive(value, f"tag_sizes[{key!r}]")
-        self.refine = bool(refine)
+        if refine is True or refine is False:
+            refine = "edges" if refine else "none"
+        if refine not in REFINE_MODES:
+            raise InvalidInputError(
+                f"Expected refine to be one of {', '.join(REFINE_MODES)} (or True / False), "
+                f"got {refine!r}."
+            )
+        #: How corners are refined: "edges", "template" or "none" (``refine``).
+        self.refine_mode = str(refine)
+        self.refine = self.refine_mode != "none"
         self.refuse_misread = bool(refuse_misread)
         try:
             self._backend = BACKENDS[backend](tuple(resolved.values()), **options)
@@ -277,7 +294,39 @@ class Detector:
             camera = self.camera
             if self.backend_name == "apriltag" and camera is not None and camera.has_distortion:
                 batch = [_straightened(ds, camera) for ds in batch]
+            if self.refine_mode == "template":
+                batch = [
+                    self._template_fitted(ds, f.gray) for ds, f in zip(batch, found, strict=True)
+                ]
         return [self._posed(ds, f.camera) for ds, f in zip(batch, found, strict=True)]
+
+    def _template_fitted(self, detections: list[Detection], gray: GrayImage) -> list[Detection]:
+        """Small tags' corners from their whole printed image (``posekit.template``), where
+        that fit passes its checks; the others as they are."""
+        out = list(detections)
+        picked: list[int] = []
+        printed: list[npt.NDArray[np.bool_]] = []
+        for i, det in enumerate(detections):
+            width = self._families[det.family].width_at_border
+            cells = self._printed(det.family, det.id)
+            if cells is not None and quad_cell_px(det.corners, width) < TEMPLATE_MAX_CELL_PX:
+                picked.append(i)
+                printed.append(cells)
+        if not picked:
+            return out
+        fits = fit_templates(
+            gray,
+            [detections[i].corners for i in picked],
+            printed,
+            [self._families[detections[i].family].width_at_border for i in picked],
+            self.camera,
+        )
+        for i, fit in zip(picked, fits, strict=True):
+            if fit.ok:
+                out[i] = detections[i].with_corners(
+                    fit.corners, refined=True, covariance=fit.covariance
+                )
+        return out
 
     def _printed(self, family: str, marker_id: int) -> npt.NDArray[np.bool_] | None:
         """The decoded tag's printed cells, which the edge fit models (``printed_cells``)."""
@@ -296,7 +345,7 @@ class Detector:
     def __repr__(self) -> str:
         return (
             f"Detector(families={list(self.families)}, backend={self.backend_name!r}, "
-            f"refine={self.refine}, camera={self.camera!r})"
+            f"refine={self.refine_mode!r}, camera={self.camera!r})"
         )
 
 
@@ -319,7 +368,7 @@ def detect(
     camera: Camera | None = None,
     tag_size: float | None = None,
     tag_sizes: TagSizes | None = None,
-    refine: bool = True,
+    refine: bool | str = True,
     **options: Any,
 ) -> list[Detection]:
     """Detect markers in an image; see :class:`Detector` for the parameters.

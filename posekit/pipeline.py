@@ -57,7 +57,7 @@ class DetectorConfig:
     hfov_deg: float | None = None
     tag_size: float | None = None
     tag_sizes: Mapping[Any, float] | None = None
-    refine: bool = True
+    refine: bool | str = True
     options: Mapping[str, Any] = field(default_factory=dict)
     layout: Layout | None = None
     #: Results also carry the :class:`~posekit.Detection` objects (``UnitResult.detections``),

@@ -37,26 +37,42 @@ CHECKS = {
 }
 
 
-def load_thresholds() -> dict[str, dict[str, Any]]:
+def load_thresholds(table: str = "preset") -> dict[str, dict[str, Any]]:
+    """The thresholds of the default pipeline (``table="preset"``), or of ``refine="template"``
+    (``table="template"``), per preset."""
     with THRESHOLDS.open("rb") as file:
-        table: dict[str, dict[str, Any]] = tomllib.load(file)["preset"]
-    return table
+        entries: dict[str, dict[str, Any]] = tomllib.load(file)[table]
+    return entries
+
+
+#: The detector option each table of thresholds.toml measures.
+REFINE = {"preset": "edges", "template": "template"}
 
 
 @cache
-def measure(preset: str, scenes: int, seed: int) -> tuple[Summary, tuple[Match, ...]]:
-    """posekit's default pipeline on the seeded scenes ``posekit synth`` would write."""
-    summary, matches = evaluate_scenes(dataset_specs(preset, scenes, seed))
+def measure(
+    preset: str, scenes: int, seed: int, refine: str = "edges"
+) -> tuple[Summary, tuple[Match, ...]]:
+    """posekit's pipeline (``refine`` as ``posekit eval --refine`` takes it) on the seeded
+    scenes ``posekit synth`` would write."""
+    summary, matches = evaluate_scenes(dataset_specs(preset, scenes, seed), refine=refine)
     return summary, tuple(matches)
 
 
 def main(names: list[str]) -> None:
-    table = load_thresholds()
-    for name in names or list(table):
+    for table_name, refine in REFINE.items():
+        table = load_thresholds(table_name)
+        _print_table(table_name, table, [n for n in names or list(table) if n in table], refine)
+
+
+def _print_table(
+    table_name: str, table: dict[str, dict[str, Any]], names: list[str], refine: str
+) -> None:
+    for name in names:
         entry = table[name]
         start = time.perf_counter()
-        summary, _ = measure(name, entry["scenes"], entry["seed"])
-        print(f"[preset.{name}]  # measured, {time.perf_counter() - start:.1f} s")
+        summary, _ = measure(name, entry["scenes"], entry["seed"], refine)
+        print(f"[{table_name}.{name}]  # measured, {time.perf_counter() - start:.1f} s")
         print(f"scenes = {entry['scenes']}\nseed = {entry['seed']}\ntags = {summary.tags}")
         for key, (attribute, _) in CHECKS.items():
             print(f"# {key} measured {getattr(summary, attribute):.5g}")

@@ -16,6 +16,8 @@ from posekit.orientation import angle_between
 from tests.regression.measure import CHECKS, load_thresholds, measure
 
 THRESHOLDS = load_thresholds()
+#: refine="template" (the whole-tag fit of small tags), on some of the same scenes.
+TEMPLATE = load_thresholds("template")
 
 
 def _measured(preset: str):
@@ -30,7 +32,8 @@ TAGLESS = {name for name, preset in PRESETS.items() if preset.tags == (0, 0)}
 def test_every_preset_has_thresholds() -> None:
     assert {"negatives"} == TAGLESS
     assert set(THRESHOLDS) == set(PRESETS) - TAGLESS
-    for name, entry in THRESHOLDS.items():
+    assert set(TEMPLATE) <= set(THRESHOLDS)
+    for name, entry in {**THRESHOLDS, **TEMPLATE}.items():
         assert set(CHECKS) <= set(entry), f"{name} lacks {set(CHECKS) - set(entry)}"
 
 
@@ -73,3 +76,29 @@ def test_accuracy_within_thresholds(preset: str) -> None:
         if not (ok and np.isfinite(value)):
             failures.append(f"{key}: measured {value:.5g}, threshold {limit}")
     assert not failures, f"preset {preset}: " + "; ".join(failures)
+
+
+@pytest.mark.parametrize("preset", sorted(TEMPLATE))
+def test_template_fit_within_thresholds(preset: str) -> None:
+    """``refine="template"`` (``posekit detect --refine template``) on the same scenes."""
+    entry = TEMPLATE[preset]
+    summary, _ = measure(preset, entry["scenes"], entry["seed"], "template")
+    failures = []
+    for key, (attribute, kind) in CHECKS.items():
+        value = getattr(summary, attribute)
+        limit = entry[key]
+        ok = value >= limit if kind == "min" else value <= limit
+        if not (ok and np.isfinite(value)):
+            failures.append(f"{key}: measured {value:.5g}, threshold {limit}")
+    assert not failures, f"template, preset {preset}: " + "; ".join(failures)
+
+
+@pytest.mark.parametrize("preset", sorted(TEMPLATE))
+def test_template_fit_is_never_worse_than_the_edge_fit(preset: str) -> None:
+    """Corners no further off than the default's on any preset, in median and in p95."""
+    entry = TEMPLATE[preset]
+    whole, _ = measure(preset, entry["scenes"], entry["seed"], "template")
+    edges, _ = _measured(preset)
+    assert whole.tags == edges.tags
+    assert whole.corner_median <= edges.corner_median
+    assert whole.corner_p95 <= edges.corner_p95
