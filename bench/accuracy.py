@@ -5,6 +5,7 @@ Run: ``.venv/bin/python bench/accuracy.py [--presets standard,small,far] [--scen
 Rows, all in one run and on the same images:
 
 - ``posekit``: ``posekit.Detector`` with its defaults (the camera of the scene, the truth's sizes);
+- ``posekit tmpl``: the same with ``refine="template"`` (small tags fitted whole);
 - ``posekit d1.5`` / ``posekit d1``: the same at ``decimate=1.5`` and ``1`` (``--decimate``);
 - ``library d2`` / ``library d1``: apriltag-python as its constructor builds it (one thread,
   ``maxhamming=1``, edge refinement on) at decimation 2 and 1, with the library's half-pixel
@@ -103,6 +104,7 @@ def bench_preset(preset: str, scenes: int, seed: int, passes: int) -> None:
         print(f"\n{preset}: families {families} are not AprilTag's; skipped")
         return
     posekit_default = detector_for(truths, camera)
+    posekit_template = detector_for(truths, camera, refine="template")
     posekit_d15 = detector_for(truths, camera, decimate=1.5)
     posekit_d1 = detector_for(truths, camera, decimate=1.0)
     sizes = {(t.family, t.id): t.size for t in truths}
@@ -118,6 +120,7 @@ def bench_preset(preset: str, scenes: int, seed: int, passes: int) -> None:
 
     runs: dict[str, Run] = {
         "posekit": posekit_default.detect,
+        "posekit tmpl": posekit_template.detect,
         "posekit d1.5": posekit_d15.detect,
         "posekit d1": posekit_d1.detect,
         "library d2": posed(library(families, 2.0)),
@@ -188,6 +191,7 @@ def bench_real(passes: int) -> None:
         return
     runs: dict[str, Run] = {
         "posekit": posekit.Detector().detect,
+        "posekit tmpl": posekit.Detector(refine="template").detect,
         "posekit d1.5": posekit.Detector(decimate=1.5).detect,
         "posekit d1": posekit.Detector(decimate=1.0).detect,
         "library d2": library(["tag36h11"], 2.0),

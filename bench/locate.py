@@ -34,6 +34,7 @@ import posekit
 from data_synth.render import render_scene
 from data_synth.spec import CameraSpec, SceneSpec, TagSpec, as_mat3, as_vec3
 from posekit import CameraLocation, Detection, Layout, Transform, body_orientation, locate_camera
+from posekit.detect import REFINE_MODES
 from posekit.orientation import angle_between
 
 CAMERA = CameraSpec(900.0, 900.0, 639.5, 359.5)
@@ -68,6 +69,8 @@ def random_camera(rng: np.random.Generator) -> Transform:
 
 #: Whether the renders blur before the pixels integrate (``--blur-first``).
 BLUR_FIRST = [False]
+#: The corner refinement of case 5 (``--refine``).
+REFINE = ["edges"]
 
 
 def render(
@@ -224,7 +227,7 @@ def small_boards(scenes: int) -> None:
         turn = Rotation.from_euler("xyz", rng.uniform(-5, 5, 3), degrees=True).as_matrix()
         cam2world = Transform(np.column_stack([np.cross(y, z), y, z]) @ turn, position)
         image, camera = render(layout, cam2world, seed=5000 + s)
-        dets = posekit.detect(image, camera=camera, tag_size=size)
+        dets = posekit.detect(image, camera=camera, tag_size=size, refine=REFINE[0])
         if len(dets) < 2:
             continue
         located = locate_camera(dets, camera, layout)
@@ -303,10 +306,17 @@ def main() -> None:
         help="render with SceneSpec.blur_first (the lens blurs before the pixels integrate)",
     )
     parser.add_argument(
+        "--refine",
+        choices=REFINE_MODES,
+        default="edges",
+        help="corner refinement of case 5 (the board coverage), as posekit detect --refine",
+    )
+    parser.add_argument(
         "--only-boards", action="store_true", help="run case 5 alone (the board coverage)"
     )
     args = parser.parse_args()
     BLUR_FIRST[0] = args.blur_first
+    REFINE[0] = args.refine
     if args.only_boards:
         small_boards(args.board_scenes)
         return

@@ -38,6 +38,7 @@ Everything is in OpenCV's pixel convention (``docs/conventions.md``).
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -68,6 +69,8 @@ START_BLUR_PX = 0.8
 BLUR_RANGE_PX = (0.2, 4.0)
 #: A fit has converged when a step would move no corner by more than this (px).
 TOLERANCE_PX = 1e-3
+#: A step that moves a corner further than this (px) has the Jacobian computed again.
+REFRESH_PX = 0.02
 ITERATIONS = 12
 #: A fit whose residual RMS is more than this share of the tag's contrast is refused: the
 #: printed image does not explain the pixels (an occlusion, a wrong decode, a glare).
@@ -195,6 +198,13 @@ class _Chunk:
         self.clipped = clipped if clipped is not None and clipped.any() else None
         self.cells_per_px = cells_per_px
         self.motion = motion
+        first, last = int(tag[0]), int(tag[-1])
+        starts = np.searchsorted(tag, np.arange(first, last + 2))
+        #: (tag, its pixels' slice) for each tag of the chunk
+        self.parts = [
+            (first + i, slice(int(a), int(b)))
+            for i, (a, b) in enumerate(itertools.pairwise(starts))
+        ]
         most = float(np.abs(rho).max()) if len(rho) else 0.0
         terms = next(
             (
@@ -310,14 +320,19 @@ def _frame(
     maps /= maps[:, :, 2:3, 2:3]  # one projective representative, so that differences mean
     H = maps[:, 0]
     dH = (maps[:, 1:9] - maps[:, 9:]) / (2 * _FD_PX)  # (K, 8, 3, 3)
-    h = np.einsum("pc,prc->pr", homogeneous, H[tag])
+    bounds = np.searchsorted(tag, np.arange(K + 1))
+    h = np.empty_like(homogeneous)
+    dh = np.empty((len(homogeneous), 3, 8))
+    for k in range(K):
+        part = slice(bounds[k], bounds[k + 1])
+        h[part] = homogeneous[part] @ H[k].T
+        dh[part] = (homogeneous[part] @ dH[k].transpose(2, 1, 0).reshape(3, 24)).reshape(-1, 3, 8)
     w = h[:, 2:]
     q = h[:, :2] / w
-    Hp = H[tag]
-    grad = (Hp[:, :2, :2] - q[:, :, None] * Hp[:, 2:3, :2]) / w[:, :, None]  # (P, 2, 2)
+    Hp = H[tag][:, :, :2]  # (P, 3, 2)
+    grad = (Hp[:, :2] - q[:, :, None] * Hp[:, 2:3]) / w[:, :, None]  # (P, 2, 2)
     cells_per_px = np.sqrt((grad**2).sum(-1))
     rho = (grad[:, 0] * grad[:, 1]).sum(-1) / (cells_per_px[:, 0] * cells_per_px[:, 1])
-    dh = np.einsum("pc,pkrc->prk", homogeneous, dH[tag])  # (P, 3, 8)
     motion = (dh[:, :2] - q[:, :, None] * dh[:, 2:3]) / w[:, :, None]
     return cells_per_px, rho, motion.astype(np.float32)
 
@@ -333,7 +348,9 @@ def _model(
     only slows Gauss-Newton a little."""
     tag = px.tag
     H = _to_square(params[:, :8].reshape(-1, 4, 2), px.widths)
-    h = np.einsum("pc,prc->pr", px.homogeneous, H[tag])
+    h = np.empty_like(px.homogeneous)
+    for k, part in px.parts:
+        h[part] = px.homogeneous[part] @ H[k].T
     q = h[:, :2] / h[:, 2:]
     base = np.floor(q)
     # A wild trial step can carry pixels far out of the tag: they see its white rings, and
@@ -368,10 +385,12 @@ def _model(
         T += px.shear[k] * np.einsum("ip,ip->p", along_v, box[1])
         parts.append((box, along_v))
     T64 = T.astype(np.float64)
-    p = params[tag]
-    contrast = p[:, _B] + (px.offset * p[:, _BX : _BY + 1]).sum(1)
-    light = (px.offset * p[:, _GX : _GY + 1]).sum(1)
-    residual = px.values - (p[:, _A] + contrast * T64 + light)
+    contrast = np.empty(len(q))
+    level = np.empty(len(q))
+    for k, part in px.parts:
+        contrast[part] = params[k, _B] + px.offset[part] @ params[k, _BX : _BY + 1]
+        level[part] = params[k, _A] + px.offset[part] @ params[k, _GX : _GY + 1]
+    residual = px.values - (level + contrast * T64)
     live = None
     if px.clipped is not None:
         # A pixel at the image's limit is only known to be at least that bright (or dark):
@@ -486,14 +505,21 @@ def _normal_matrices(
     px: _Batch, J: Float32Array, residual: FloatArray
 ) -> tuple[FloatArray, FloatArray]:
     """Each tag's ``J^T J`` (K, 15, 15) and ``J^T r`` (K, 15), in float64."""
-    J64 = J.astype(np.float64)
     K = len(px.counts)
     JtJ = np.empty((K, _N, _N))
     for k in range(K):
-        part = J64[px.bounds[k] : px.bounds[k + 1]]
+        part = J[px.bounds[k] : px.bounds[k + 1]].astype(np.float64)
         JtJ[k] = part.T @ part
-    Jtr = px.per_tag(J64 * residual[:, None])
-    return JtJ, Jtr
+    return JtJ, _gradients(px, J, residual)
+
+
+def _gradients(px: _Batch, J: Float32Array, residual: FloatArray) -> FloatArray:
+    """Each tag's ``J^T r`` (K, 15), in float64."""
+    out = np.empty((len(px.counts), _N))
+    for k in range(len(out)):
+        part = slice(px.bounds[k], px.bounds[k + 1])
+        out[k] = residual[part] @ J[part].astype(np.float64)
+    return out
 
 
 def fit_templates(
@@ -550,8 +576,11 @@ def fit_templates(
     converged = np.zeros(K, dtype=bool)
     done = np.zeros(K, dtype=bool)
     eye = np.eye(_N)
+    JtJ, _ = _normal_matrices(px, J, residual)
     for _ in range(ITERATIONS):
-        JtJ, Jtr = _normal_matrices(px, J, residual)
+        # The Jacobian is kept while the steps are small (``REFRESH_PX``): the trials need
+        # only the model's values, a third of its cost with derivatives.
+        Jtr = _gradients(px, J, residual)
         diagonal = np.diagonal(JtJ, axis1=1, axis2=2)
         damped = JtJ + (damping[:, None] * diagonal + 1e-9)[:, :, None] * eye
         try:
@@ -560,17 +589,14 @@ def fit_templates(
             break
         step[done] = 0.0
         trial = params + step
-        trial_residual, trial_J = _evaluate(trial, px, derivatives=True, active=~done)
-        assert trial_J is not None
+        trial_residual, _ = _evaluate(trial, px, derivatives=False, active=~done)
         trial_cost = px.per_tag(trial_residual**2)
         in_range = (trial[:, _S] > 0.5 * BLUR_RANGE_PX[0]) & (trial[:, _S] < 2 * BLUR_RANGE_PX[1])
         better = (trial_cost < cost) & in_range & ~done & np.isfinite(trial_cost)
         # A decrease within float32's rounding of the model: at the minimum.
         settled = better & (cost - trial_cost < 1e-6 * cost)
-        take = better[px.tag]
         params = np.where(better[:, None], trial, params)
-        residual = np.where(take, trial_residual, residual)
-        J = np.where(take[:, None], trial_J, J)
+        residual = np.where(better[px.tag], trial_residual, residual)
         cost = np.where(better, trial_cost, cost)
         damping = np.where(better, np.maximum(damping / 3, 1e-7), damping * 10)
         # Converged once a step would move no corner by more than the tolerance, taken or
@@ -581,6 +607,12 @@ def fit_templates(
         done |= newly | (damping > 1e6)
         if done.all():
             break
+        refresh = better & ~done & (moved > REFRESH_PX)
+        if refresh.any():
+            _, fresh = _evaluate(params, px, derivatives=True, active=refresh)
+            assert fresh is not None
+            J = np.where(refresh[px.tag][:, None], fresh, J)
+            JtJ = np.where(refresh[:, None, None], _normal_matrices(px, J, residual)[0], JtJ)
     JtJ, _ = _normal_matrices(px, J, residual)
     variance = cost / np.maximum(px.counts - _N, 1)
     with np.errstate(all="ignore"):
