@@ -79,6 +79,8 @@ MAX_RMS_SHARE = 0.25
 MIN_CONTRAST = 10.0
 #: A fit that moves a corner further than this share of a cell from its start is refused.
 MAX_SHIFT_CELLS = 0.75
+#: The largest neighbour correlation of residuals the covariance is scaled for.
+MAX_CORRELATION = 0.8
 #: Fewest pixels a fit needs: more than a few per parameter.
 MIN_PIXELS = 60
 
@@ -245,8 +247,11 @@ class _Batch:
         widths: FloatArray,
         starts: FloatArray,
         clipped: Float32Array | None,
+        lens: FloatArray | None = None,
     ) -> None:
         homogeneous = np.concatenate([points, np.ones((len(points), 1))], 1)
+        #: Per tag, its pixels' window (rows, columns) and their flat places in it.
+        self.windows: list[tuple[tuple[int, ...], IntArray]] = []
         self.values = values
         self.tag = tag
         self.bounds = np.searchsorted(tag, np.arange(len(starts) + 1))
@@ -254,7 +259,7 @@ class _Batch:
         centres = np.add.reduceat(points, self.bounds[:-1], axis=0) / self.counts[:, None]
         offset = points - centres[tag]
         origin = origins[tag]  # each pixel's index of its tag's cell 0
-        cells_per_px, rho, motion = _frame(homogeneous, tag, starts, widths)
+        cells_per_px, rho, motion = _frame(homogeneous, tag, starts, widths, lens)
         self.chunks: list[tuple[slice, _Chunk]] = []
         first = 0
         while first < len(starts):
@@ -306,7 +311,11 @@ def _evaluate(
 
 
 def _frame(
-    homogeneous: FloatArray, tag: IntArray, corners: FloatArray, widths: FloatArray
+    homogeneous: FloatArray,
+    tag: IntArray,
+    corners: FloatArray,
+    widths: FloatArray,
+    lens: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray, Float32Array]:
     """At each pixel, for its tag's quad ``corners[tag]`` (K, 8): the cells per pixel along u
     and along v (P, 2; the lengths of grad u and grad v), the correlation ``rho`` (P,) of an
@@ -331,6 +340,10 @@ def _frame(
     q = h[:, :2] / w
     Hp = H[tag][:, :, :2]  # (P, 3, 2)
     grad = (Hp[:, :2] - q[:, :, None] * Hp[:, 2:3]) / w[:, :, None]  # (P, 2, 2)
+    if lens is not None:
+        # The blur is the image's, isotropic in distorted pixels: through the undistortion's
+        # Jacobian at each pixel first.
+        grad = grad @ lens
     cells_per_px = np.sqrt((grad**2).sum(-1))
     rho = (grad[:, 0] * grad[:, 1]).sum(-1) / (cells_per_px[:, 0] * cells_per_px[:, 1])
     motion = (dh[:, :2] - q[:, :, None] * dh[:, 2:3]) / w[:, :, None]
@@ -447,6 +460,8 @@ def _gather(
     size = max(len(c) for c in cells) + 2 * (_REACH + 1)
     points_list, values_list, tags, grids, origins, kept_widths, starts = [], [], [], [], [], [], []
     used: list[int] = []
+    windows: list[tuple[tuple[int, ...], IntArray]] = []
+    lenses: list[FloatArray] = []
     for i, (corners, printed, width) in enumerate(zip(quads, cells, widths, strict=True)):
         lo = np.floor(corners.min(0)).astype(int) - 2
         hi = np.ceil(corners.max(0)).astype(int) + 2
@@ -458,7 +473,9 @@ def _gather(
         points = np.stack([xs.ravel(), ys.ravel()], -1).astype(np.float64)
         values = gray[ys.ravel(), xs.ravel()].astype(np.float64)
         start = np.asarray(corners, np.float64)
+        lens = None
         if camera is not None:
+            lens = _undistortion_jacobian(camera, points)
             points = camera.undistort_points(points)
             start = camera.undistort_points(start)
         H = _to_square(start[None], np.array([float(width)]))[0]
@@ -469,7 +486,10 @@ def _gather(
             continue
         k = len(used)
         used.append(i)
+        windows.append((ys.shape, np.flatnonzero(keep)))
         points_list.append(points[keep])
+        if lens is not None:
+            lenses.append(lens[keep])
         values_list.append(values[keep])
         tags.append(np.full(int(keep.sum()), k))
         grid = np.ones((size, size), np.float32)
@@ -497,8 +517,45 @@ def _gather(
         np.array(kept_widths),
         start_all,
         clipped,
+        np.concatenate(lenses) if lenses else None,
     )
+    batch.windows = windows
     return batch, used, start_all
+
+
+def _undistortion_jacobian(camera: Camera, points: FloatArray) -> FloatArray:
+    """(P, 2, 2): d undistorted / d distorted pixel at each point, by central differences."""
+    step = 0.5
+    columns = [
+        (camera.undistort_points(points + d) - camera.undistort_points(points - d)) / (2 * step)
+        for d in (np.array([step, 0.0]), np.array([0.0, step]))
+    ]
+    return np.stack(columns, -1)
+
+
+def _correlation_inflation(residual: FloatArray, shape: tuple[int, ...], where: IntArray) -> float:
+    """How much more the corners vary than independent pixels' residuals make them:
+    ``1 + rho_x + rho_y``, the rhos the residuals' correlations with their right and lower
+    neighbours (negative ones taken as 0, at most ``MAX_CORRELATION``).
+
+    A corner moves with sums of residuals weighted by the model's derivatives, which change
+    sign across each edge: a correlation along an edge adds to their variance, one across it
+    mostly cancels, and the sides run along x or along y about equally, hence the first
+    order term, half of what a uniform weight would see. Measured on the ``small`` renders
+    (JPEG quality 80, rho about 0.2 and 0.26): the corners' chi-square per degree of freedom
+    1.44 unscaled, 0.58 with a separable autoregression's factor, about 1 with this one."""
+    grid = np.full(int(np.prod(shape)), np.nan)
+    grid[where] = residual
+    table = grid.reshape(shape)
+    power = float(np.nanmean(table**2))
+    if not power > 0:
+        return 1.0
+    factor = 1.0
+    for a, b in ((table[:, :-1], table[:, 1:]), (table[:-1], table[1:])):
+        products = a * b
+        rho = float(np.nanmean(products)) / power if np.isfinite(products).any() else 0.0
+        factor += min(max(rho, 0.0), MAX_CORRELATION)
+    return factor
 
 
 def _normal_matrices(
@@ -615,6 +672,13 @@ def fit_templates(
             JtJ = np.where(refresh[:, None, None], _normal_matrices(px, J, residual)[0], JtJ)
     JtJ, _ = _normal_matrices(px, J, residual)
     variance = cost / np.maximum(px.counts - _N, 1)
+    # Neighbouring pixels' residuals are correlated where the image was compressed (JPEG's
+    # blocks) or the model misses a smooth part of it; the fit's variance counts every pixel
+    # as independent, so it is scaled by how many the correlation makes them worth.
+    variance *= [
+        _correlation_inflation(residual[px.bounds[k] : px.bounds[k + 1]], *px.windows[k])
+        for k in range(K)
+    ]
     with np.errstate(all="ignore"):
         try:
             inverse = np.linalg.inv(JtJ)

@@ -158,11 +158,15 @@ def test_quads_at_and_past_the_image_edge_do_not_crash() -> None:
     assert template.fit_templates(gray, [], [], []) == []
 
 
-def test_the_distorted_lens_is_undone_before_the_fit() -> None:
-    detector = _detector("distorted", 8, 11, refine="template")
+@pytest.mark.parametrize("preset", ["distorted", "fisheye"])
+def test_the_lens_is_undone_before_the_fit(preset: str) -> None:
+    """The pixels are undistorted, and the blur (the image's, isotropic in distorted pixels)
+    is carried through the undistortion's Jacobian: without that, fisheye corners were worse
+    than the edge fit's."""
+    detector = _detector(preset, 8, 11, refine="template")
     assert detector.camera is not None and detector.camera.has_distortion
-    edges = _errors_by_tag("distorted", 8, 11, _detector("distorted", 8, 11).detect)
-    whole = _errors_by_tag("distorted", 8, 11, detector.detect)
+    edges = _errors_by_tag(preset, 8, 11, _detector(preset, 8, 11).detect)
+    whole = _errors_by_tag(preset, 8, 11, detector.detect)
     common = edges.keys() & whole.keys()
     assert common
     assert _median_on(whole, common) <= _median_on(edges, common)
@@ -190,3 +194,32 @@ def test_only_small_tags_are_fitted_whole() -> None:
             assert moved or not small or not b.refined
             changed[small] += moved
     assert changed[False] == 0 and changed[True] >= 1
+
+
+def _template_chi2(preset: str, count: int, seed: int) -> list[float]:
+    """Chi-square per degree of freedom of the template-fitted tags' corners against the
+    truth, under their reported covariance."""
+    images, truths = _scenes(preset, count, seed)
+    detector = _detector(preset, count, seed, refine="template")
+    width = get_family("tag36h11").width_at_border
+    out = []
+    for gray, truth in zip(images, truths, strict=True):
+        found, _ = match_detections(detector.detect(gray), truth)
+        for m in found:
+            d = m.detection
+            if d is None or m.truth.visible_fraction < 1.0 or d.corner_covariance is None:
+                continue
+            if template.quad_cell_px(d.corners, width) < template.TEMPLATE_MAX_CELL_PX:
+                e = (d.corners - m.truth.corners).reshape(8)
+                out.append(float(e @ np.linalg.solve(d.corner_covariance, e)) / 8)
+    return out
+
+
+def test_the_covariance_counts_jpegs_correlated_residuals(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``small`` is JPEG at quality 80: neighbouring residuals correlate (about 0.2), and a
+    covariance that counts the pixels as independent is 1.4x too small."""
+    honest = _template_chi2("small", 12, 2)
+    assert len(honest) >= 25
+    assert 0.75 <= np.mean(honest) <= 1.3, np.mean(honest)
+    monkeypatch.setattr(template, "_correlation_inflation", lambda *_: 1.0)
+    assert np.mean(_template_chi2("small", 12, 2)) > 1.3
