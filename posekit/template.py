@@ -26,9 +26,11 @@ normal CDF's tetrachoric series ``Phi2(x, y; rho) = Phi(x) Phi(y) + phi(x) phi(y
 k! He_{k-1}(x) He_{k-1}(y)`` keeps it a sum of such products, one per term. Left out, the
 shear of a tilted tag moved its fitted corners by up to 0.05 px (measured on renders).
 
-The corner covariance is the fit's: the residual variance times the corner block of the
+The corner covariance is the fit's: the residual variance, scaled for the residuals'
+correlation between neighbours (``_correlation_inflation``), times the corner block of the
 inverse normal matrix. With lens distortion the pixel centres are undistorted first, so the
-tag is a homography where it is fitted, and the corners are distorted back. A pixel at the
+tag is a homography where it is fitted, the blur is carried through the undistortion's
+Jacobian at each pixel, and the corners are distorted back. A pixel at the
 image's limit (0 or 255 in 8 bits) is clipped, not measured: where the model is past the
 limit it has no residual, as in ``posekit.refine``. All tags of an image are fitted together,
 vectorised.
@@ -47,6 +49,7 @@ import numpy as np
 import numpy.typing as npt
 
 from posekit.camera import Camera, corners_jacobian
+from posekit.errors import InvalidInputError
 from posekit.refine import _CLIPPED_AT, square_homographies
 from posekit.validation import FloatArray
 
@@ -247,11 +250,12 @@ class _Batch:
         widths: FloatArray,
         starts: FloatArray,
         clipped: Float32Array | None,
+        windows: list[tuple[tuple[int, ...], IntArray]],
         lens: FloatArray | None = None,
     ) -> None:
         homogeneous = np.concatenate([points, np.ones((len(points), 1))], 1)
         #: Per tag, its pixels' window (rows, columns) and their flat places in it.
-        self.windows: list[tuple[tuple[int, ...], IntArray]] = []
+        self.windows = windows
         self.values = values
         self.tag = tag
         self.bounds = np.searchsorted(tag, np.arange(len(starts) + 1))
@@ -517,9 +521,9 @@ def _gather(
         np.array(kept_widths),
         start_all,
         clipped,
+        windows,
         np.concatenate(lenses) if lenses else None,
     )
-    batch.windows = windows
     return batch, used, start_all
 
 
@@ -607,6 +611,16 @@ def fit_templates(
     list of TemplateFit
         One per quad, in order.
     """
+    if np.ndim(gray) != 2:
+        raise InvalidInputError(f"Expected a grey image (H, W), got shape {np.shape(gray)}.")
+    if not len(quads) == len(cells) == len(width_at_border):
+        raise InvalidInputError(
+            f"Expected as many cells and widths as quads ({len(quads)}), got {len(cells)} "
+            f"and {len(width_at_border)}."
+        )
+    for quad in quads:
+        if np.shape(quad) != (4, 2):
+            raise InvalidInputError(f"Expected quads of shape (4, 2), got {np.shape(quad)}.")
     starts = [np.asarray(q, dtype=np.float64).reshape(4, 2) for q in quads]
     out = [TemplateFit(s, None, float("nan"), float("nan"), False) for s in starts]
     if not starts:

@@ -156,6 +156,12 @@ def test_quads_at_and_past_the_image_edge_do_not_crash() -> None:
     fits = template.fit_templates(gray, quads, [cells] * 3, [8] * 3)
     assert [f.ok for f in fits] == [False, False, False]
     assert template.fit_templates(gray, [], [], []) == []
+    with pytest.raises(posekit.InvalidInputError, match="Expected quads of shape"):
+        template.fit_templates(gray, [np.zeros((3, 2))], [cells], [8])
+    with pytest.raises(posekit.InvalidInputError, match="Expected as many cells"):
+        template.fit_templates(gray, quads, [cells], [8])
+    with pytest.raises(posekit.InvalidInputError, match="Expected a grey image"):
+        template.fit_templates(np.zeros((4, 4, 3), np.uint8), [], [], [])
 
 
 @pytest.mark.parametrize("preset", ["distorted", "fisheye"])
