@@ -13,6 +13,7 @@ from posekit.detect import REFINE_MODES
 from posekit.errors import InvalidInputError, UsageError
 from posekit.families import DICTIONARY_SUFFIXES, Family
 from posekit.layout import Layout
+from posekit.template import TEMPLATE_MAX_CELL_PX
 from posekit.validation import check_positive
 
 CAMERA_HELP = (
@@ -89,6 +90,14 @@ def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
         help="corner refinement: edges (fit each tag's four sides; the default), template "
         "(then also fit each small tag's whole printed image, cells under 6 px: corners about "
         "half as far off, at a few ms a tag), none (the backend's corners)",
+    )
+    parser.add_argument(
+        "--template-cells",
+        type=float,
+        default=TEMPLATE_MAX_CELL_PX,
+        metavar="PX",
+        help="with --refine template, fit the tags whose cells are under PX px whole (default "
+        "%(default)g; inf: every tag, about ten times the time)",
     )
     parser.add_argument(
         "--no-refine",
@@ -216,6 +225,7 @@ def detector_config(args: argparse.Namespace) -> DetectorConfig:
         tag_size=args.tag_size,
         tag_sizes=sizes or None,
         refine="none" if args.no_refine else args.refine,
+        template_max_cell_px=args.template_cells,
         options=options,
         layout=layout,
     )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import threading
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple
@@ -91,6 +92,11 @@ class Detector:
         tag's whole printed image to its pixels (``posekit.template``; cells under
         ``TEMPLATE_MAX_CELL_PX``), for corners about half as far off on small tags, at a few
         milliseconds a tag. ``"none"`` (or False): the backend's corners.
+    template_max_cell_px : float
+        With ``refine="template"``: the tags fitted whole are those whose cells are under this
+        (px, along the shortest side; default ``TEMPLATE_MAX_CELL_PX``, 6). ``inf`` fits every
+        tag whole: on the ``jpeg`` renders the corners go from 0.023 to 0.007 px, at about
+        ten times the time (large tags have tens of thousands of pixels).
     refuse_misread : bool
         Drop a detection of a weak family (25 bits or fewer) whose quad is better explained by
         a marker of a finer family: a tag36h11 tag "decoded" as DICT_4X4_1000, say
@@ -113,6 +119,7 @@ class Detector:
         tag_sizes: TagSizes | None = None,
         refine: bool | str = True,
         refuse_misread: bool = True,
+        template_max_cell_px: float = TEMPLATE_MAX_CELL_PX,
         **options: Any,
     ) -> None:
         if isinstance(families, (str, Family)):
@@ -146,6 +153,16 @@ class Detector:
             )
         #: How corners are refined: "edges", "template" or "none" (``refine``).
         self.refine_mode = str(refine)
+        try:
+            limit = float(template_max_cell_px)
+        except (TypeError, ValueError):
+            limit = math.nan
+        if not limit > 0:  # nan too; inf fits every tag whole
+            raise InvalidInputError(
+                f"Expected template_max_cell_px to be a number > 0 (inf for every tag), got "
+                f"{template_max_cell_px!r}."
+            )
+        self.template_max_cell_px = limit
         self.refine = self.refine_mode != "none"
         self.refuse_misread = bool(refuse_misread)
         try:
@@ -309,7 +326,8 @@ class Detector:
         for i, det in enumerate(detections):
             width = self._families[det.family].width_at_border
             cells = self._printed(det.family, det.id)
-            if cells is not None and quad_cell_px(det.corners, width) < TEMPLATE_MAX_CELL_PX:
+            small = quad_cell_px(det.corners, width) < self.template_max_cell_px
+            if cells is not None and small:
                 picked.append(i)
                 printed.append(cells)
         if not picked:

@@ -33,6 +33,7 @@ from posekit.locate import (
 )
 from posekit.orientation import Orientation
 from posekit.records import body_record, camera_record, detection_record
+from posekit.template import TEMPLATE_MAX_CELL_PX
 
 __all__ = ["DetectorConfig", "Pipeline", "UnitResult", "world_axis_length", "write_annotated"]
 
@@ -58,6 +59,8 @@ class DetectorConfig:
     tag_size: float | None = None
     tag_sizes: Mapping[Any, float] | None = None
     refine: bool | str = True
+    #: With ``refine="template"``, the largest cells (px) of the tags fitted whole.
+    template_max_cell_px: float = TEMPLATE_MAX_CELL_PX
     options: Mapping[str, Any] = field(default_factory=dict)
     layout: Layout | None = None
     #: Results also carry the :class:`~posekit.Detection` objects (``UnitResult.detections``),
@@ -85,6 +88,7 @@ class DetectorConfig:
             tag_size=self.tag_size,
             tag_sizes=self.tag_sizes,
             refine=self.refine,
+            template_max_cell_px=self.template_max_cell_px,
             **dict(self.options),
         )
 

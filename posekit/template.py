@@ -50,7 +50,7 @@ import numpy.typing as npt
 
 from posekit.camera import Camera, corners_jacobian
 from posekit.errors import InvalidInputError
-from posekit.refine import _CLIPPED_AT, square_homographies
+from posekit.refine import _CLIPPED_AT, _gauss_cdf, square_homographies
 from posekit.validation import FloatArray
 
 __all__ = [
@@ -160,19 +160,6 @@ def _to_square(corners: FloatArray, widths: FloatArray) -> FloatArray:
     to_square = np.asarray(np.linalg.inv(square_homographies(corners)), dtype=np.float64)
     to_square[:, :2] *= widths[:, None, None]
     return to_square
-
-
-def _normal_cdf(z: Float32Array) -> Float32Array:
-    """The standard normal CDF to within 1.8e-4 (the tanh form, as ``posekit.refine`` uses):
-    4x faster than ``ndtr``, and symmetric, so a fitted step is not moved by it."""
-    t = z * z
-    t *= _F(0.0356774081)
-    t += _F(0.7978845608)
-    t *= z
-    np.tanh(t, out=t)
-    t *= _F(0.5)
-    t += _F(0.5)
-    return t
 
 
 class _Chunk:
@@ -392,7 +379,7 @@ def _model(
     hermite = [np.ones_like(z), z]
     for k in range(2, terms + 1):
         hermite.append(z * hermite[-1] - (k - 1) * hermite[-2])
-    F = [_normal_cdf(z)] + [pdf * he for he in hermite[: terms + 1]]
+    F = [_gauss_cdf(z)] + [pdf * he for he in hermite[: terms + 1]]
     local = px.neighbourhoods(index)  # (5, 5, P), [v, u]
     T = np.zeros(len(q), np.float32)
     parts = []

@@ -3,6 +3,7 @@ rendered ground truth."""
 
 from __future__ import annotations
 
+import math
 from functools import cache
 from typing import Any
 
@@ -229,3 +230,24 @@ def test_the_covariance_counts_jpegs_correlated_residuals(monkeypatch: pytest.Mo
     assert 0.75 <= np.mean(honest) <= 1.3, np.mean(honest)
     monkeypatch.setattr(template, "_correlation_inflation", lambda *_: 1.0)
     assert np.mean(_template_chi2("small", 12, 2)) > 1.3
+
+
+def test_every_tag_is_fitted_whole_at_an_infinite_cell_limit() -> None:
+    """``template_max_cell_px=inf`` (``--template-cells inf``): large tags too, and their
+    corners nearer the truth than the edge fit's (``standard``)."""
+    small_only = _errors_by_tag(
+        "standard", 6, 4, _detector("standard", 6, 4, refine="template").detect
+    )
+    every = _errors_by_tag(
+        "standard",
+        6,
+        4,
+        _detector("standard", 6, 4, refine="template", template_max_cell_px=math.inf).detect,
+    )
+    common = small_only.keys() & every.keys()
+    changed = [k for k in common if small_only[k] != every[k]]
+    assert len(changed) >= 5
+    assert _median_on(every, set(changed)) < _median_on(small_only, set(changed))
+    for bad in (0, -1.0, "six", math.nan):
+        with pytest.raises(posekit.InvalidInputError, match="template_max_cell_px"):
+            posekit.Detector(template_max_cell_px=bad)  # type: ignore[arg-type]

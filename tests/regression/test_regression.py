@@ -7,6 +7,8 @@ run through the pipeline ``posekit eval`` runs. Its recall and errors must stay 
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -64,10 +66,8 @@ def test_pipeline_abdfgh_agree_with_solvepnp(preset: str) -> None:
         assert redo < 1e-9
 
 
-@pytest.mark.parametrize("preset", sorted(THRESHOLDS))
-def test_accuracy_within_thresholds(preset: str) -> None:
-    summary, _ = _measured(preset)
-    entry = THRESHOLDS[preset]
+def _failures(summary: Any, entry: dict[str, Any]) -> list[str]:
+    """The checks of ``CHECKS`` a summary misses, against one entry of thresholds.toml."""
     failures = []
     for key, (attribute, kind) in CHECKS.items():
         value = getattr(summary, attribute)
@@ -75,6 +75,13 @@ def test_accuracy_within_thresholds(preset: str) -> None:
         ok = value >= limit if kind == "min" else value <= limit
         if not (ok and np.isfinite(value)):
             failures.append(f"{key}: measured {value:.5g}, threshold {limit}")
+    return failures
+
+
+@pytest.mark.parametrize("preset", sorted(THRESHOLDS))
+def test_accuracy_within_thresholds(preset: str) -> None:
+    summary, _ = _measured(preset)
+    failures = _failures(summary, THRESHOLDS[preset])
     assert not failures, f"preset {preset}: " + "; ".join(failures)
 
 
@@ -83,13 +90,7 @@ def test_template_fit_within_thresholds(preset: str) -> None:
     """``refine="template"`` (``posekit detect --refine template``) on the same scenes."""
     entry = TEMPLATE[preset]
     summary, _ = measure(preset, entry["scenes"], entry["seed"], "template")
-    failures = []
-    for key, (attribute, kind) in CHECKS.items():
-        value = getattr(summary, attribute)
-        limit = entry[key]
-        ok = value >= limit if kind == "min" else value <= limit
-        if not (ok and np.isfinite(value)):
-            failures.append(f"{key}: measured {value:.5g}, threshold {limit}")
+    failures = _failures(summary, entry)
     assert not failures, f"template, preset {preset}: " + "; ".join(failures)
 
 
