@@ -92,15 +92,15 @@ class Detector:
         tag's whole printed image to its pixels (``posekit.template``; cells under
         ``TEMPLATE_MAX_CELL_PX``), for corners about half as far off on small tags, at a few
         milliseconds a tag. ``"none"`` (or False): the backend's corners.
+    refuse_misread : bool
+        Drop a detection of a weak family (25 bits or fewer) whose quad is better explained by
+        a marker of a finer family: a tag36h11 tag "decoded" as DICT_4X4_1000, say
+        (:func:`posekit.misread.finer_markers`; default True).
     template_max_cell_px : float
         With ``refine="template"``: the tags fitted whole are those whose cells are under this
         (px, along the shortest side; default ``TEMPLATE_MAX_CELL_PX``, 6). ``inf`` fits every
         tag whole: on the ``jpeg`` renders the corners go from 0.023 to 0.007 px, at about
         ten times the time (large tags have tens of thousands of pixels).
-    refuse_misread : bool
-        Drop a detection of a weak family (25 bits or fewer) whose quad is better explained by
-        a marker of a finer family: a tag36h11 tag "decoded" as DICT_4X4_1000, say
-        (:func:`posekit.misread.finer_markers`; default True).
     **options
         Backend tuning with the libraries' defaults: apriltag ``decimate=2.0, blur=0.0,
         refine_edges=True, threads=1``, and per family ``max_hamming`` and ``min_margin``
@@ -144,7 +144,7 @@ class Detector:
         self.tag_sizes: dict[Any, float] = {}
         for key, value in (tag_sizes or {}).items():
             self.tag_sizes[key] = check_positive(value, f"tag_sizes[{key!r}]")
-        if refine is True or refine is False:
+        if isinstance(refine, (bool, np.bool_)):
             refine = "edges" if refine else "none"
         if refine not in REFINE_MODES:
             raise InvalidInputError(

@@ -106,7 +106,6 @@ _Z_FLAT = 8.0
 #: ``_SHEAR_ERROR`` of the contrast.
 _SHEAR_TERMS = 3
 _SHEAR_ERROR = 1e-3
-_PHI_0 = 1.0 / np.sqrt(2.0 * np.pi)  # the largest phi(x) He_k(x) takes, near enough
 #: Pixels per chunk of the model's arrays (``_Chunk``).
 CHUNK_PX = 4096
 
@@ -164,7 +163,8 @@ def _to_square(corners: FloatArray, widths: FloatArray) -> FloatArray:
 
 class _Chunk:
     """Some consecutive tags' pixels, as ``_model`` reads them: few enough to stay in the
-    processor's cache (``CHUNK_PX``), which made the model 3x faster than on a whole batch."""
+    processor's cache (``CHUNK_PX``): a quarter faster than the whole batch's arrays on
+    ``crowded`` images."""
 
     def __init__(
         self,
@@ -202,7 +202,8 @@ class _Chunk:
             (
                 k
                 for k in range(_SHEAR_TERMS + 1)
-                if most ** (k + 1) / math.factorial(k + 1) * _PHI_0**2 < _SHEAR_ERROR
+                if most ** (k + 1) / math.factorial(k + 1) * _INV_SQRT_2PI**2
+                < _SHEAR_ERROR  # phi He_k is about phi(0) at most
             ),
             _SHEAR_TERMS,
         )
