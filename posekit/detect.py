@@ -323,6 +323,7 @@ class Detector:
         out = list(detections)
         picked: list[int] = []
         printed: list[npt.NDArray[np.bool_]] = []
+        widths: list[int] = []
         for i, det in enumerate(detections):
             width = self._families[det.family].width_at_border
             cells = self._printed(det.family, det.id)
@@ -330,14 +331,11 @@ class Detector:
             if cells is not None and small:
                 picked.append(i)
                 printed.append(cells)
+                widths.append(width)
         if not picked:
             return out
         fits = fit_templates(
-            gray,
-            [detections[i].corners for i in picked],
-            printed,
-            [self._families[detections[i].family].width_at_border for i in picked],
-            self.camera,
+            gray, [detections[i].corners for i in picked], printed, widths, self.camera
         )
         for i, fit in zip(picked, fits, strict=True):
             if fit.ok:
