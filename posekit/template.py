@@ -40,7 +40,6 @@ Everything is in OpenCV's pixel convention (``docs/conventions.md``).
 
 from __future__ import annotations
 
-import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -174,11 +173,11 @@ class _Chunk:
         offset: FloatArray,
         origin: IntArray,
         cells: Float32Array,
-        widths: FloatArray,
         clipped: Float32Array | None,
         cells_per_px: FloatArray,
         rho: FloatArray,
         motion: Float32Array,
+        parts: list[tuple[int, slice]],
     ) -> None:
         self.homogeneous = homogeneous
         self.values = values
@@ -186,17 +185,11 @@ class _Chunk:
         self.offset = offset
         self.origin = origin
         self.cells = cells
-        self.widths = widths
         self.clipped = clipped if clipped is not None and clipped.any() else None
         self.cells_per_px = cells_per_px
         self.motion = motion
-        first, last = int(tag[0]), int(tag[-1])
-        starts = np.searchsorted(tag, np.arange(first, last + 2))
-        #: (tag, its pixels' slice) for each tag of the chunk
-        self.parts = [
-            (first + i, slice(int(a), int(b)))
-            for i, (a, b) in enumerate(itertools.pairwise(starts))
-        ]
+        #: (tag, its pixels' slice in the chunk) for each tag of the chunk
+        self.parts = parts
         most = float(np.abs(rho).max()) if len(rho) else 0.0
         terms = next(
             (
@@ -246,12 +239,13 @@ class _Batch:
         self.windows = windows
         self.values = values
         self.tag = tag
+        self.widths = widths
         self.bounds = np.searchsorted(tag, np.arange(len(starts) + 1))
         self.counts = np.diff(self.bounds)
         centres = np.add.reduceat(points, self.bounds[:-1], axis=0) / self.counts[:, None]
         offset = points - centres[tag]
         origin = origins[tag]  # each pixel's index of its tag's cell 0
-        cells_per_px, rho, motion = _frame(homogeneous, tag, starts, widths, lens)
+        cells_per_px, rho, motion = _frame(homogeneous, self.bounds, starts, widths, lens)
         self.chunks: list[tuple[slice, _Chunk]] = []
         first = 0
         while first < len(starts):
@@ -259,6 +253,10 @@ class _Batch:
             while last < len(starts) and self.bounds[last + 1] - self.bounds[first] <= CHUNK_PX:
                 last += 1
             part = slice(self.bounds[first], self.bounds[last])
+            parts = [
+                (k, slice(self.bounds[k] - part.start, self.bounds[k + 1] - part.start))
+                for k in range(first, last)
+            ]
             self.chunks.append(
                 (
                     part,
@@ -269,11 +267,11 @@ class _Batch:
                         offset[part],
                         origin[part],
                         cells,
-                        widths,
                         None if clipped is None else clipped[part],
                         cells_per_px[part],
                         rho[part],
                         motion[part],
+                        parts,
                     ),
                 )
             )
@@ -292,10 +290,11 @@ def _evaluate(
     ``active`` (K,), only over chunks holding an active tag (the others' rows are zero)."""
     residual = np.zeros(len(px.values))
     J = np.zeros((len(px.values), _N), np.float32) if derivatives else None
+    H = _to_square(params[:, :8].reshape(-1, 4, 2), px.widths)
     for part, chunk in px.chunks:
         if active is not None and not active[chunk.tag[0] : chunk.tag[-1] + 1].any():
             continue
-        r, j = _model(params, chunk, derivatives)
+        r, j = _model(params, H, chunk, derivatives)
         residual[part] = r
         if J is not None:
             J[part] = j
@@ -304,12 +303,13 @@ def _evaluate(
 
 def _frame(
     homogeneous: FloatArray,
-    tag: IntArray,
+    bounds: IntArray,
     corners: FloatArray,
     widths: FloatArray,
     lens: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray, Float32Array]:
-    """At each pixel, for its tag's quad ``corners[tag]`` (K, 8): the cells per pixel along u
+    """At each pixel, for its tag's quad (``corners``, (K, 8); tag k's pixels are
+    ``bounds[k]:bounds[k + 1]``): the cells per pixel along u
     and along v (P, 2; the lengths of grad u and grad v), the correlation ``rho`` (P,) of an
     image Gaussian's u and v, and how u and v move with the 8 corner coordinates (P, 2, 8;
     the homography's derivatives by central differences)."""
@@ -321,7 +321,7 @@ def _frame(
     maps /= maps[:, :, 2:3, 2:3]  # one projective representative, so that differences mean
     H = maps[:, 0]
     dH = (maps[:, 1:9] - maps[:, 9:]) / (2 * _FD_PX)  # (K, 8, 3, 3)
-    bounds = np.searchsorted(tag, np.arange(K + 1))
+    tag = np.repeat(np.arange(K), np.diff(bounds))
     h = np.empty_like(homogeneous)
     dh = np.empty((len(homogeneous), 3, 8))
     for k in range(K):
@@ -343,16 +343,16 @@ def _frame(
 
 
 def _model(
-    params: FloatArray, px: _Chunk, derivatives: bool
+    params: FloatArray, H: FloatArray, px: _Chunk, derivatives: bool
 ) -> tuple[FloatArray, Float32Array | None]:
-    """The residuals ``values - I(x)`` (P,) for the tags' parameters (K, 15) and, with
+    """The residuals ``values - I(x)`` (P,) for the tags' parameters (K, 15), whose maps to
+    their squares are ``H`` (K, 3, 3; ``_to_square``), and, with
     ``derivatives``, the model's Jacobian (P, 15) by each pixel's tag's parameters.
 
     The blur's scale in cells, ``rho`` and the pixels' motion with the corners are the
     start's (``_frame``): over the fit's sub-pixel moves they change by well under 1 %, which
     only slows Gauss-Newton a little."""
     tag = px.tag
-    H = _to_square(params[:, :8].reshape(-1, 4, 2), px.widths)
     h = np.empty_like(px.homogeneous)
     for k, part in px.parts:
         h[part] = px.homogeneous[part] @ H[k].T
