@@ -2,8 +2,9 @@
 
 Run: ``.venv/bin/python bench/misread.py [--passes 15]``
 
-The check (``posekit.misread``) reads each weak-family detection on the finer grids and
-compares two markers' images for the few whose reading comes near a finer code. The images
+The checks (``posekit.misread``): ``finer_markers`` reads each weak-family detection on the
+finer grids and compares two markers' images for the few whose reading comes near a finer
+code; ``unprinted`` fits each one's own marker image and judges its flat white paper. The images
 are GridBoards of 35 markers (5x7, 1280x720, blur 0.8) of DICT_4X4_50 and DICT_5X5_100. Each
 row times ``Detector.detect`` with ``refuse_misread=False`` (the baseline) and with the
 default, with the edge fit off and on, in the same run; the ratio is the check's over it.

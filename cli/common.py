@@ -81,7 +81,8 @@ def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="keep detections of weak families (25 bits or fewer: 4x4 and 5x5 ArUco, tag16h5, "
         "tag25h9) whose quad a finer marker explains better, such as a tag36h11 tag decoded "
-        "as DICT_4X4_1000 (refused by default)",
+        "as DICT_4X4_1000, or that is no printed marker, such as a symbol whose strokes read "
+        "as a code (refused by default)",
     )
     parser.add_argument(
         "--refine",

@@ -17,7 +17,7 @@ from posekit.detection import Backend, Detection
 from posekit.errors import InvalidInputError
 from posekit.families import Family, get_family, printed_cells
 from posekit.image import GrayImage, to_gray
-from posekit.misread import finer_markers
+from posekit.misread import finer_markers, unprinted
 from posekit.pose import estimate_pose
 from posekit.refine import refine_quads_many, straighten_corners
 from posekit.template import TEMPLATE_MAX_CELL_PX, fit_templates, quad_cell_px
@@ -95,7 +95,8 @@ class Detector:
     refuse_misread : bool
         Drop a detection of a weak family (25 bits or fewer) whose quad is better explained by
         a marker of a finer family: a tag36h11 tag "decoded" as DICT_4X4_1000, say
-        (:func:`posekit.misread.finer_markers`; default True).
+        (:func:`posekit.misread.finer_markers`), or whose white paper is not flat, as a
+        printed symbol's strokes are not (:func:`posekit.misread.unprinted`; default True).
     template_max_cell_px : float
         With ``refine="template"``: the tags fitted whole are those whose cells are under this
         (px, along the shortest side; default ``TEMPLATE_MAX_CELL_PX``, 6). ``inf`` fits every
@@ -273,6 +274,8 @@ class Detector:
             also = tuple(self._families.values())
             finer = finer_markers(gray, detections, self._families, also)
             detections = [d for d, truth in zip(detections, finer, strict=True) if truth is None]
+            symbol = unprinted(gray, detections, self._families)
+            detections = [d for d, refused in zip(detections, symbol, strict=True) if not refused]
         return Found(gray, detections, camera)
 
     def refine_and_pose(self, found: Sequence[Found]) -> list[list[Detection]]:

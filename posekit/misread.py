@@ -14,6 +14,12 @@ image leaves. Bits alone cannot decide: a true 4x4 marker read on an 8-cell grid
 and columns, and 3-15 % of them come within 2-3 bits of some 36-bit code. The images can: on
 the finer grid the cell edges fall where the coarse marker has none. ``docs/conventions.md``
 ("Ghost tags") gives the measurements.
+
+:func:`unprinted` asks whether the quad is a printed marker at all. A printed symbol (the
+"fragile" glass on a parcel) can read as a 4x4 code with every bit right: its thin light
+strokes fall in the cells the code has white. The tag's printed image fitted to the pixels
+(``posekit.template``) then leaves its white paper far from flat: the strokes fill a fraction
+of each cell, and the fitted contrast is the strokes' dim average.
 """
 
 from __future__ import annotations
@@ -29,14 +35,16 @@ import numpy.typing as npt
 from posekit.detection import Detection
 from posekit.families import FAMILIES, Family, opencv_dictionary, printed_cells
 from posekit.image import GrayImage
-from posekit.refine import square_homographies
+from posekit.refine import refine_quads, square_homographies
 
 __all__ = [
     "FINER_FIT",
     "MAX_CHECKED_BITS",
+    "MAX_WHITE_SHARE",
     "PROPOSAL_BITS",
     "checks_misreads",
     "finer_markers",
+    "unprinted",
 ]
 
 #: A finer marker is accepted when its image leaves at most this share of the residual the
@@ -48,6 +56,17 @@ PROPOSAL_BITS = 1 / 16
 #: Families of at most this many data bits are checked: there a random reading is a code one
 #: time in 16 (DICT_4X4_1000) to 10^4 (tag25h9); with 36 bits, one in 2x10^4 or fewer.
 MAX_CHECKED_BITS = 25
+#: A checked family's detection is refused when, where its marker's image is flat white, the
+#: quad's residual is more than this share of its contrast (``_paper_share``). Measured: true
+#: markers at most 0.18 on the shared photos and 0.26 on renders (``small``'s 15 px tags, and
+#: markers warped with noise 10 or JPEG quality 40); the printed symbol the photos show as
+#: ``DICT_4X4_50`` marker 17, 0.35.
+MAX_WHITE_SHARE = 0.3
+#: Where the marker's blurred image is at least this share of white, it is flat white
+#: (``_paper_share``).
+_FLAT_WHITE = 0.9
+#: A quad whose flat white is under this share of its square is not judged.
+_MIN_FLAT_SHARE = 0.02
 #: The predefined dictionaries a misread marker may truly belong to (the largest of each kind;
 #: the smaller dictionaries of a size are their first codes).
 FINER_FAMILIES = (
@@ -338,3 +357,116 @@ def _misfit(
         gain = max(along, 0.0) / power if power > 0 else 0.0
         best = min(best, float(target @ target) - gain * along)
     return best
+
+
+def unprinted(
+    gray: GrayImage,
+    detections: Sequence[Detection],
+    families: Mapping[str, Family],
+) -> list[bool]:
+    """For each detection, whether its pixels are unlike its marker as printed: where the
+    marker's image is flat white, the quad is not (``MAX_WHITE_SHARE``), or it holds no paper
+    lighter than the ink.
+
+    The quad is resampled onto the canonical square, as in :func:`finer_markers`, and
+    compared with its own marker's image (``_paper_share``); a quad that fails is judged
+    again on corners fitted to its sides (``posekit.refine.refine_quads``), and refused only
+    if it fails again or its sides cannot be fitted. Only the families :func:`checks_misreads`
+    checks are judged; others are never refused. A quad too blurred to show flat paper
+    (``_MIN_FLAT_SHARE``) stands.
+
+    Parameters
+    ----------
+    gray : ndarray
+        The image the detections came from.
+    detections : sequence of Detection
+        Corners in posekit's order and pixel convention.
+    families : mapping
+        Family name -> :class:`Family`, for every detection's family.
+
+    Returns
+    -------
+    list of bool
+        Per detection, True where it is refused.
+    """
+    suspects: list[int] = []
+    for i, detection in enumerate(detections):
+        family = families[detection.family]
+        if checks_misreads(family) and _unflat(gray, detection.corners, family, detection.id):
+            suspects.append(i)
+    refused = [False] * len(detections)
+    if not suspects:
+        return refused
+    # A backend's corners can be a pixel off on a small marker, which puts the edges of its
+    # cells where the image is flat: a suspect is judged again on corners fitted to its sides.
+    fits = refine_quads(
+        gray,
+        np.array([detections[i].corners for i in suspects], dtype=np.float64),
+        [families[detections[i].family].width_at_border for i in suspects],
+    )
+    for i, fit in zip(suspects, fits, strict=True):
+        detection = detections[i]
+        family = families[detection.family]
+        refused[i] = not fit.ok or _unflat(gray, fit.corners, family, detection.id)
+    return refused
+
+
+def _unflat(gray: GrayImage, corners: npt.ArrayLike, family: Family, marker_id: int) -> bool:
+    """Whether the quad's paper is further from flat than ``MAX_WHITE_SHARE``."""
+    patch, local = _patch(gray, np.asarray(corners, dtype=np.float64))
+    side = float(np.linalg.norm(np.roll(local, -1, axis=0) - local, axis=1).mean())
+    image = _marker_image(family, marker_id, 0)
+    return bool(_paper_share(_canonical(patch, local), image, side) > MAX_WHITE_SHARE)
+
+
+@lru_cache(maxsize=1)
+def _plane_terms() -> npt.NDArray[np.float64]:
+    """(3, N): 1, x and y across the canonical square (-1 to 1)."""
+    axis = np.linspace(-1.0, 1.0, _CANONICAL)
+    y, x = np.meshgrid(axis, axis, indexing="ij")
+    return np.stack([np.ones(x.size), x.ravel(), y.ravel()])
+
+
+def _paper_share(
+    canonical: npt.NDArray[np.float64], image: npt.NDArray[np.float64], side_px: float
+) -> float:
+    """The residual RMS where the marker's image is flat white, over the fitted contrast.
+
+    The image is blurred by whichever of ``_BLURS_PX`` fits best, under a black level and a
+    contrast that each vary linearly across the quad (light falls unevenly). Flat white is
+    where the blurred image is at least ``_FLAT_WHITE`` of white. NaN when under
+    ``_MIN_FLAT_SHARE`` of the square is; infinite when the contrast is not positive."""
+    target = canonical.ravel()
+    plane = _plane_terms()
+    scale = _CANONICAL / max(side_px, 1e-9)
+    whites = (
+        np.stack(
+            [
+                (
+                    cv2.GaussianBlur(image, (0, 0), sigma * scale)
+                    if sigma * scale > 0.05
+                    else image
+                ).ravel()
+                for sigma in _BLURS_PX
+            ]
+        )
+        / 255.0
+    )
+    # Every blur's least squares at once: (blurs, 6, N) terms, their normal equations.
+    terms = np.concatenate(
+        [np.broadcast_to(plane, (len(whites), *plane.shape)), plane * whites[:, None]], axis=1
+    )
+    along = terms @ target
+    gram = terms @ terms.transpose(0, 2, 1) + 1e-9 * np.eye(6)
+    coefficients = np.linalg.solve(gram, along[:, :, None])[:, :, 0]
+    costs = float(target @ target) - np.einsum("bi,bi->b", coefficients, along)
+    best = int(np.argmin(costs))
+    white = whites[best]
+    residual = target - coefficients[best] @ terms[best]
+    contrast = float(coefficients[best, 3])
+    flat = white >= _FLAT_WHITE
+    if flat.mean() < _MIN_FLAT_SHARE:
+        return float("nan")
+    if contrast <= 0.0:
+        return float("inf")
+    return float(np.sqrt(np.mean(residual[flat] ** 2)) / contrast)

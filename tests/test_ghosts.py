@@ -37,8 +37,11 @@ def test_no_ghosts_on_tagless_renders(negatives: list, family: str, decimate: fl
 
 def test_the_old_acceptance_lets_ghosts_in(negatives: list) -> None:
     """The same images at the C library's max_hamming=2 and no margin floor: the defaults are
-    what keeps them out, not the images."""
-    detector = posekit.Detector("tag16h5", max_hamming=2, min_margin=0.0, refine=False)
+    what keeps them out, not the images (the misread checks off: they refuse some of these
+    too)."""
+    detector = posekit.Detector(
+        "tag16h5", max_hamming=2, min_margin=0.0, refine=False, refuse_misread=False
+    )
     assert sum(len(detector.detect(image)) for image in negatives[:50]) > 50
 
 
@@ -127,16 +130,54 @@ def test_a_weak_familys_own_markers_are_never_taken_for_finer_ones(
 @pytest.mark.realdata
 def test_no_misread_ghosts_on_the_shared_photos(realdata: Path) -> None:
     """OpenCV's defaults decode 7 DICT_4X4_1000 markers and 4 tag16h5 on the photos, none of
-    which holds one: 6 and 4 of them are tag36h11 tags and 6x6 markers, refused. The one left
-    is a printed symbol, the "fragile" glass on the box in singlemarkersoriginal.jpg, which
-    fits marker 17's image as well as real markers fit their own."""
+    which holds one: 6 and 4 of them are tag36h11 tags and 6x6 markers, refused as misreads
+    of finer markers."""
     photos = sorted(realdata.glob("*/*.jpg")) + sorted(realdata.glob("*/*.png"))
     images = [(p.name, cv2.imread(str(p))) for p in photos]
-    for family, expected in (
-        ("DICT_4X4_1000", [("singlemarkersoriginal.jpg", 17)]),
-        ("DICT_4X4_50", [("singlemarkersoriginal.jpg", 17)]),
-        ("tag16h5", []),
-    ):
+    for family in ("DICT_4X4_1000", "DICT_4X4_50", "tag16h5"):
         detector = posekit.Detector(family, backend="aruco", refine=False)
         found = [(name, d.id) for name, image in images for d in detector.detect(image)]
-        assert found == expected, family
+        assert found == [], family
+
+
+@pytest.mark.realdata
+def test_a_printed_symbol_read_as_a_marker_is_refused(
+    realdata: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The "fragile" glass on the box in singlemarkersoriginal.jpg reads as DICT_4X4_50
+    marker 17 with every bit right, and fits that marker's image as well as true markers fit
+    their own (``misread.finer_markers`` keeps it). Its white paper is not flat: its thin
+    strokes leave 0.35 of the contrast where the marker is white."""
+    image = cv2.imread(str(realdata / "opencv-contrib-aruco" / "singlemarkersoriginal.jpg"))
+    detector = posekit.Detector("DICT_4X4_50", backend="aruco", refine=False)
+    assert detector.detect(image) == []
+    monkeypatch.setattr(misread, "MAX_WHITE_SHARE", np.inf)
+    assert [d.id for d in detector.detect(image)] == [17]
+
+
+@pytest.mark.parametrize(
+    ("family", "dictionary"),
+    [("DICT_4X4_50", cv2.aruco.DICT_4X4_50), ("tag16h5", cv2.aruco.DICT_APRILTAG_16h5)],
+)
+@pytest.mark.parametrize(("noise", "quality"), [(10.0, None), (6.0, 40)])
+def test_noisy_or_compressed_true_markers_are_not_taken_for_symbols(
+    family: str, dictionary: int, noise: float, quality: int | None
+) -> None:
+    """Noise of 10 gray levels on top of ``warped_marker``'s 3, or JPEG at quality 40: every
+    marker OpenCV finds is kept (their flat paper's residual reached 0.25 of the contrast on
+    200 such markers, against the limit's 0.3)."""
+    rng = np.random.default_rng(11)
+    drawn = cv2.aruco.getPredefinedDictionary(dictionary)
+    images = []
+    for i in range(100):
+        image = warped_marker(rng, drawn, i % 30, rng.uniform(15, 80)).astype(float)
+        image = np.clip(image + rng.normal(0.0, noise, image.shape), 0, 255).astype(np.uint8)
+        if quality is not None:
+            encoded = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])[1]
+            image = np.asarray(cv2.imdecode(encoded, cv2.IMREAD_GRAYSCALE))
+        images.append(image)
+    checked = posekit.Detector(family, backend="aruco")
+    kept = posekit.Detector(family, backend="aruco", refuse_misread=False)
+    found = [sorted(d.id for d in kept.detect(image)) for image in images]
+    assert sum(map(len, found)) >= 80
+    assert [sorted(d.id for d in checked.detect(image)) for image in images] == found
