@@ -35,6 +35,14 @@ def test_no_ghosts_on_tagless_renders(negatives: list, family: str, decimate: fl
     assert sum(len(detector.detect(image)) for image in negatives) == 0
 
 
+@pytest.mark.parametrize("family", ["DICT_4X4_1000", "DICT_4X4_50", "tag16h5"])
+def test_no_aruco_ghosts_on_tagless_renders(negatives: list, family: str) -> None:
+    """OpenCV's ArucoDetector decodes one texture of the 200 as a marker of every 4x4
+    dictionary; its paper is not flat (0.81 of its contrast), and it is refused."""
+    detector = posekit.Detector(family, backend="aruco", refine=False)
+    assert sum(len(detector.detect(image)) for image in negatives) == 0
+
+
 def test_the_old_acceptance_lets_ghosts_in(negatives: list) -> None:
     """The same images at the C library's max_hamming=2 and no margin floor: the defaults are
     what keeps them out, not the images (the misread checks off: they refuse some of these
