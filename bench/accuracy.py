@@ -29,7 +29,8 @@ library finds at decimation 1 with no bit corrected (the reference the issue set
 all 36 photos for families none of them holds (tag16h5 and tag25h9 through the AprilTag rows,
 the ArUco 4x4 dictionaries through posekit's aruco backend and OpenCV's defaults); and, for
 the aprilrobotics photos, the distance to the corners that set publishes (the library's own at
-decimation 1 without edge refinement, so a check of agreement, not of truth).
+decimation 1 without edge refinement, so a check of agreement, not of truth). The same ghost
+counts follow on the 200 ``negatives`` renders (textures and random quads, seed 3).
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ import numpy as np
 import posekit
 from data_synth.dataset import dataset_specs
 from data_synth.evaluate import Match, corner_chi2, detector_for, match_detections
+from data_synth.presets import make_scenes
 from data_synth.render import TagTruth, render_scene
 from posekit.backends.apriltag import APRILTAG_PIXEL_OFFSET, from_library
 from posekit.detection import Detection
@@ -237,13 +239,14 @@ def bench_real(passes: int) -> None:
                 f"{name:12s} {hits / max(total, 1):7.3f} {extra:6d} "
                 f"{_median(distances):12.3f} {seconds * 1e3:6.1f} {seconds / bare:5.2f}"
             )
-    bench_ghosts()
-
-
-def bench_ghosts() -> None:
     photos = sorted(REALDATA.glob("*/*.jpg")) + sorted(REALDATA.glob("*/*.png"))
     images = [to_gray(load_image(p)) for p in photos]
-    print(f"\nghosts on the {len(images)} shared photos (none holds these families)")
+    bench_ghosts(images, f"the {len(images)} shared photos")
+
+
+def bench_ghosts(images: Sequence[GrayImage], what: str) -> None:
+    """Detections of weak families on images that hold none."""
+    print(f"\nghosts on {what} (none holds these families)")
     for family in ("tag16h5", "tag25h9"):
         counts = {
             "posekit": posekit.Detector(family, refine=False),
@@ -290,6 +293,8 @@ def main() -> None:
             bench_preset(preset, args.scenes, args.seed, args.passes)
     if not args.no_real:
         bench_real(args.passes)
+    negatives = [to_gray(render_scene(spec)[0]) for spec in make_scenes("negatives", 200, seed=3)]
+    bench_ghosts(negatives, "the 200 `negatives` renders (seed 3)")
 
 
 if __name__ == "__main__":
