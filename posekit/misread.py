@@ -17,9 +17,9 @@ the finer grid the cell edges fall where the coarse marker has none. ``docs/conv
 
 :func:`unprinted` asks whether the quad is a printed marker at all. A printed symbol (the
 "fragile" glass on a parcel) can read as a 4x4 code with every bit right: its thin light
-strokes fall in the cells the code has white. The tag's printed image fitted to the pixels
-(``posekit.template``) then leaves its white paper far from flat: the strokes fill a fraction
-of each cell, and the fitted contrast is the strokes' dim average.
+strokes fall in the cells the code has white. Its own marker's image, fitted to the quad's
+canonical square, then leaves the white paper far from flat: the strokes fill a fraction of
+each cell, and the fitted contrast is their dim average.
 """
 
 from __future__ import annotations
@@ -439,19 +439,11 @@ def _paper_share(
     target = canonical.ravel()
     plane = _plane_terms()
     scale = _CANONICAL / max(side_px, 1e-9)
-    whites = (
-        np.stack(
-            [
-                (
-                    cv2.GaussianBlur(image, (0, 0), sigma * scale)
-                    if sigma * scale > 0.05
-                    else image
-                ).ravel()
-                for sigma in _BLURS_PX
-            ]
-        )
-        / 255.0
-    )
+    blurred = [
+        cv2.GaussianBlur(image, (0, 0), sigma * scale) if sigma * scale > 0.05 else image
+        for sigma in _BLURS_PX
+    ]
+    whites = np.stack([b.ravel() for b in blurred]) / 255.0  # (blurs, N), 0 ink to 1 paper
     # Every blur's least squares at once: (blurs, 6, N) terms, their normal equations.
     terms = np.concatenate(
         [np.broadcast_to(plane, (len(whites), *plane.shape)), plane * whites[:, None]], axis=1
