@@ -143,9 +143,7 @@ def finer_markers(
         quads = np.array([detections[i].corners for i in members], dtype=np.float64)
         proposals = _proposals(gray, quads, family, tuple(also))
         for k, candidates in proposals.items():
-            patch, corners = _patch(gray, quads[k])
-            side = float(np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1).mean())
-            canonical = _canonical(patch, corners)
+            canonical, side = _resampled(gray, quads[k])
             # posekit's corner 0 is the family's upright top-left.
             claimed = _marker_image(family, detections[members[k]].id, 0)
             own = max(_misfit(canonical, claimed, side), 1e-12)
@@ -223,6 +221,15 @@ def _patch(
     high = np.minimum(np.ceil(corners.max(axis=0)).astype(int) + 3, gray.shape[1::-1])
     patch = np.asarray(gray[low[1] : high[1], low[0] : high[0]], dtype=np.float32)
     return patch, corners - low
+
+
+def _resampled(
+    gray: GrayImage, corners: npt.NDArray[np.float64]
+) -> tuple[npt.NDArray[np.float64], float]:
+    """The quad on the canonical square (``_canonical``) and its mean side (px)."""
+    patch, local = _patch(gray, corners)
+    side = float(np.linalg.norm(np.roll(local, -1, axis=0) - local, axis=1).mean())
+    return _canonical(patch, local), side
 
 
 @lru_cache(maxsize=16)
@@ -413,10 +420,9 @@ def unprinted(
 
 def _unflat(gray: GrayImage, corners: npt.ArrayLike, family: Family, marker_id: int) -> bool:
     """Whether the quad's paper is further from flat than ``MAX_WHITE_SHARE``."""
-    patch, local = _patch(gray, np.asarray(corners, dtype=np.float64))
-    side = float(np.linalg.norm(np.roll(local, -1, axis=0) - local, axis=1).mean())
+    canonical, side = _resampled(gray, np.asarray(corners, dtype=np.float64))
     image = _marker_image(family, marker_id, 0)
-    return bool(_paper_share(_canonical(patch, local), image, side) > MAX_WHITE_SHARE)
+    return bool(_paper_share(canonical, image, side) > MAX_WHITE_SHARE)
 
 
 @lru_cache(maxsize=1)
