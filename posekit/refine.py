@@ -117,6 +117,8 @@ class _Band(NamedTuple):
     #: (P,) +1 where a pixel is at its image's brightest value, -1 at its darkest, else 0;
     #: None where no pixel is (:data:`_CLIPPED_AT`).
     clipped: npt.NDArray[np.int8] | None = None
+    #: (P, 2) each pixel's column and row in its image; None where not recorded.
+    pixel: npt.NDArray[np.intp] | None = None
 
 
 def _band(
@@ -185,6 +187,7 @@ def _band(
     else:
         inside = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
     flat = y * w + x  # the pixel's index in its image, where inside
+    column, row = x, y
     along = q - p
     length = np.sqrt((along * along).sum(-1))
     ux, uy = (along / length[:, None]).T
@@ -226,7 +229,8 @@ def _band(
             clipped[part] = (values[part] >= limits[1]).astype(np.int8)
             clipped[part] -= values[part] <= limits[0]
     coords, tau = np.stack([x[keep], y[keep]], -1), 2.0 * tau[keep] - 1.0
-    return _Band(coords, values, edge, tau, clipped if clipped.any() else None)
+    pixel = np.stack([column[keep], row[keep]], -1).astype(np.intp)
+    return _Band(coords, values, edge, tau, clipped if clipped.any() else None, pixel)
 
 
 #: The values an image of each integer type clips its light to (its darkest and brightest).
@@ -627,6 +631,47 @@ def _line_covariance(
     return result
 
 
+#: The largest neighbour correlation of an edge's residuals that ``_correlation_inflation``
+#: counts.
+MAX_CORRELATION = 0.8
+#: Pixels further than this many blur widths from the fitted edge are its flat part.
+_FLAT_Z = 2.0
+
+
+def _correlation_inflation(
+    residual: FloatArray,
+    edge: npt.NDArray[np.intp],
+    pixel: npt.NDArray[np.intp],
+    n_edges: int,
+    flat: npt.NDArray[np.bool_],
+) -> FloatArray:
+    """Per edge (E,), how much more its line varies than independent pixels' residuals make
+    it: ``1 + rho_x + rho_y``, the rhos the residuals' correlations with their right and lower
+    neighbours in the band (negative ones taken as 0, at most ``MAX_CORRELATION``), as
+    ``posekit.template`` scales its fit's."""
+    span = pixel.max(0) + 2 if len(pixel) else np.array([2, 2])
+    code = (edge * span[1] + pixel[:, 1]) * span[0] + pixel[:, 0]
+    order = np.argsort(code)
+    ordered = code[order]
+    power = np.bincount(edge[flat], residual[flat] ** 2, n_edges) / np.maximum(
+        np.bincount(edge[flat], minlength=n_edges), 1
+    )
+    factor = np.ones(n_edges)
+    for step in (1, int(span[0])):
+        at = np.minimum(np.searchsorted(ordered, code + step), len(ordered) - 1)
+        paired = ordered[at] == code + step
+        mine = np.flatnonzero(paired)
+        theirs = order[at[paired]]
+        both = flat[mine] & flat[theirs]
+        mine, theirs = mine[both], theirs[both]
+        products = np.bincount(edge[mine], residual[mine] * residual[theirs], n_edges)
+        pairs = np.bincount(edge[mine], minlength=n_edges)
+        with np.errstate(all="ignore"):
+            rho = np.where((pairs > 0) & (power > 0), products / np.maximum(pairs, 1) / power, 0.0)
+        factor += np.clip(rho, 0.0, MAX_CORRELATION)
+    return factor
+
+
 def _fit_edges(
     band: _Band,
     normal: FloatArray,
@@ -694,6 +739,12 @@ def _fit_edges(
     ok &= (blur > _BLUR_RANGE[0]) & (blur < _BLUR_RANGE[1])
     ok &= (contrast > _MIN_CONTRAST) & (rms < _MAX_RMS_SHARE * contrast)
     line_cov = _line_covariance(JtJ, cost, measured, n, origin)
+    if band.pixel is not None:
+        final = _evaluate(params, layout.owner, layout.first_block, px)
+        residual = final.residual.reshape(-1)[layout.dest].astype(np.float64)
+        flat = np.abs(final.z.reshape(-1)[layout.dest]) > _FLAT_Z
+        factor = _correlation_inflation(residual, band.edge, band.pixel, n_edges, flat)
+        line_cov *= factor[:, None, None]
     ok &= np.isfinite(line_cov).all(axis=(1, 2))
     return _Fit(
         n, params[:, _RHO] + (n * origin).sum(-1), params[:, _S], params[:, _B0], ok, line_cov
