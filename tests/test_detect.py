@@ -670,3 +670,33 @@ def test_a_quad_with_its_corners_on_a_line_is_refused_not_an_error(with_cells: b
             (fit,) = refine_quads_many([gray], [corners], [[8]], cells=cells)[0]
         assert not fit.ok
         np.testing.assert_array_equal(fit.corners, corners[0])
+
+
+def test_edge_fit_covariance_counts_jpegs_correlated_residuals(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """On the ``small`` renders (JPEG 80) neighbouring residuals correlate, so the edge fit's
+    independent-pixel covariance is too small: on these 20 scenes the corners' chi-square per
+    degree of freedom against the truth is 2.14 without the scaling, and 1.51 scaled by the
+    correlation on each side's flat part."""
+    from data_synth.evaluate import corner_chi2, detector_for, match_detections
+    from data_synth.presets import make_scenes
+    from data_synth.render import render_scene
+    from posekit import refine
+
+    scenes = [(render_scene(spec), spec) for spec in make_scenes("small", 20, seed=0)]
+
+    def chi2_mean() -> float:
+        values = []
+        for (image, truths), spec in scenes:
+            camera = spec.camera.to_camera(spec.width, spec.height)
+            found = detector_for(truths, camera).detect(image)
+            for m in match_detections(found, truths)[0]:
+                if m.detection is not None and m.detection.refined:
+                    values.append(corner_chi2(m, camera))
+        assert len(values) >= 40
+        return float(np.nanmean(values))
+
+    scaled = chi2_mean()
+    monkeypatch.setattr(refine, "MAX_CORRELATION", 0.0)
+    assert scaled < 1.8 < chi2_mean()
