@@ -117,8 +117,9 @@ class _Band(NamedTuple):
     #: (P,) +1 where a pixel is at its image's brightest value, -1 at its darkest, else 0;
     #: None where no pixel is (:data:`_CLIPPED_AT`).
     clipped: npt.NDArray[np.int8] | None = None
-    #: (P, 2) each pixel's column and row in its image; None where not recorded.
-    pixel: npt.NDArray[np.intp] | None = None
+    #: (M, 2) pairs of pixels of one segment that are image neighbours (across the line
+    #: within a run, or along it between runs); None where not recorded.
+    neighbours: npt.NDArray[np.intp] | None = None
 
 
 def _band(
@@ -187,7 +188,6 @@ def _band(
     else:
         inside = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
     flat = y * w + x  # the pixel's index in its image, where inside
-    column, row = x, y
     along = q - p
     length = np.sqrt((along * along).sum(-1))
     ux, uy = (along / length[:, None]).T
@@ -229,8 +229,43 @@ def _band(
             clipped[part] = (values[part] >= limits[1]).astype(np.int8)
             clipped[part] -= values[part] <= limits[0]
     coords, tau = np.stack([x[keep], y[keep]], -1), 2.0 * tau[keep] - 1.0
-    pixel = np.stack([column[keep], row[keep]], -1).astype(np.intp)
-    return _Band(coords, values, edge, tau, clipped if clipped.any() else None, pixel)
+    neighbours = _neighbour_pairs(keep, step_edge, stride, b_line)
+    return _Band(coords, values, edge, tau, clipped if clipped.any() else None, neighbours)
+
+
+def _neighbour_pairs(
+    keep: npt.NDArray[np.bool_],
+    step_edge: npt.NDArray[np.intp],
+    stride: FloatArray,
+    b_line: FloatArray,
+) -> npt.NDArray[np.intp]:
+    """(M, 2) the kept pixels (their places in the flat band) of ``_band``'s runs ``keep``
+    (S, K) that are image neighbours: next in a run (across the line), and in the next run
+    of the same segment at the same place across (along the line, where runs are a pixel
+    apart)."""
+    n_steps, width = keep.shape
+    kept = np.flatnonzero(keep)  # each band pixel's place in the runs, ascending
+    index = np.full(keep.size, -1, dtype=np.intp)
+    index[kept] = np.arange(len(kept))
+    step, k = np.divmod(kept, width)
+    # Across: the next place in the same run.
+    nxt = np.flatnonzero((np.diff(kept) == 1) & (k[:-1] < width - 1))
+    across = np.stack([nxt, nxt + 1], -1)
+    # Along: run s + 1's pixel beside run s's k-th is its (k + b_s - b_{s+1})-th.
+    last = step < n_steps - 1
+    mine = np.flatnonzero(last)
+    s_mine = step[mine]
+    beside = k[mine] + (b_line[s_mine] - b_line[s_mine + 1]).astype(np.intp)
+    ok = (
+        (step_edge[s_mine + 1] == step_edge[s_mine])
+        & (stride[step_edge[s_mine]] == 1.0)
+        & (beside >= 0)
+        & (beside < width)
+    )
+    mine, target = mine[ok], (s_mine[ok] + 1) * width + beside[ok]
+    theirs = index[target]
+    along = np.stack([mine[theirs >= 0], theirs[theirs >= 0]], -1)
+    return np.concatenate([across, along])
 
 
 #: The values an image of each integer type clips its light to (its darkest and brightest).
@@ -517,14 +552,17 @@ def _jacobian(
 
 def _gauss_newton(
     params: FloatArray, layout: _Layout, px: _Pixels, extent: FloatArray
-) -> tuple[FloatArray, FloatArray, FloatArray]:
+) -> tuple[FloatArray, FloatArray, FloatArray, Float32Array, Float32Array]:
     """Damped Gauss-Newton (Levenberg-Marquardt) over all edges at once, each edge stopping
     once its line moves less than ``_TOLERANCE_PX`` over its band, whatever the others do:
     an edge's fit does not depend on the edges it is batched with. Converged edges leave the
-    arrays. Returns the parameters (E, 7), cost (E,) and normal matrices (E, 7, 7)."""
+    arrays. Returns the parameters (E, 7), cost (E,), normal matrices (E, 7, 7), and the
+    final residuals and z of the padded pixels (blocks, ``_BLOCK``)."""
     n_edges = len(params)
     owner, blocks, first_block = layout.owner, layout.blocks, layout.first_block
     state = _evaluate(params, owner, first_block, px)
+    residual_all, z_all = np.empty_like(state.residual), np.empty_like(state.z)
+    block_rows = np.arange(len(owner))  # the active blocks' rows in the full layout
     J = np.empty((len(owner), _N, _BLOCK), np.float32)
     J[:, _A0] = px.mask
     J[:, _A1] = px.tau
@@ -541,6 +579,9 @@ def _gauss_newton(
             params_all[active], cost_all[active] = params, state.cost
             keep = ~done
             keep_blocks = keep[owner]
+            left = block_rows[~keep_blocks]
+            residual_all[left], z_all[left] = state.residual[~keep_blocks], state.z[~keep_blocks]
+            block_rows = block_rows[keep_blocks]
             active = active[keep]
             params, lam, extent, done = params[keep], lam[keep], extent[keep], done[keep]
             px, state, J = px.take(keep_blocks), state.take(keep_blocks, keep), J[keep_blocks]
@@ -580,7 +621,8 @@ def _gauss_newton(
         if done.all():
             break
     params_all[active], cost_all[active] = params, state.cost
-    return params_all, cost_all, JtJ_all
+    residual_all[block_rows], z_all[block_rows] = state.residual, state.z
+    return params_all, cost_all, JtJ_all, residual_all, z_all
 
 
 def _start(
@@ -641,35 +683,27 @@ _FLAT_Z = 2.0
 def _correlation_inflation(
     residual: FloatArray,
     edge: npt.NDArray[np.intp],
-    pixel: npt.NDArray[np.intp],
+    neighbours: npt.NDArray[np.intp],
     n_edges: int,
     flat: npt.NDArray[np.bool_],
 ) -> FloatArray:
     """Per edge (E,), how much more its line varies than independent pixels' residuals make
-    it: ``1 + rho_x + rho_y``, the rhos the residuals' correlations with their right and lower
-    neighbours in the band (negative ones taken as 0, at most ``MAX_CORRELATION``), as
-    ``posekit.template`` scales its fit's."""
-    span = pixel.max(0) + 2 if len(pixel) else np.array([2, 2])
-    code = (edge * span[1] + pixel[:, 1]) * span[0] + pixel[:, 0]
-    order = np.argsort(code)
-    ordered = code[order]
+    it: ``1 + rho``, ``rho`` the residuals' correlation with their ``neighbours`` (across and
+    along the line, which together are the right and lower neighbours; 0 to
+    ``2 MAX_CORRELATION``), as ``posekit.template`` scales its fit's, but over the band's
+    ``flat`` pixels only (more than ``_FLAT_Z`` blur widths from the edge). There the image's
+    own correlation (JPEG's) shows; the misfit at the edge correlates neighbours too, but
+    does not move the line (docs/conventions.md)."""
     power = np.bincount(edge[flat], residual[flat] ** 2, n_edges) / np.maximum(
         np.bincount(edge[flat], minlength=n_edges), 1
     )
-    factor = np.ones(n_edges)
-    for step in (1, int(span[0])):
-        at = np.minimum(np.searchsorted(ordered, code + step), len(ordered) - 1)
-        paired = ordered[at] == code + step
-        mine = np.flatnonzero(paired)
-        theirs = order[at[paired]]
-        both = flat[mine] & flat[theirs]
-        mine, theirs = mine[both], theirs[both]
-        products = np.bincount(edge[mine], residual[mine] * residual[theirs], n_edges)
-        pairs = np.bincount(edge[mine], minlength=n_edges)
-        with np.errstate(all="ignore"):
-            rho = np.where((pairs > 0) & (power > 0), products / np.maximum(pairs, 1) / power, 0.0)
-        factor += np.clip(rho, 0.0, MAX_CORRELATION)
-    return factor
+    mine, theirs = neighbours[flat[neighbours].all(1)].T
+    products = np.bincount(edge[mine], residual[mine] * residual[theirs], n_edges)
+    pairs = np.bincount(edge[mine], minlength=n_edges)
+    with np.errstate(all="ignore"):
+        rho = np.where((pairs > 0) & (power > 0), products / np.maximum(pairs, 1) / power, 0.0)
+    # Half the pairs are across the line and half along it: rho_x + rho_y is twice their mean.
+    return 1.0 + np.clip(2.0 * rho, 0.0, 2.0 * MAX_CORRELATION)
 
 
 def _fit_edges(
@@ -725,7 +759,7 @@ def _fit_edges(
         _BLUR_START_PX * scale,
         zero,
     ]
-    params, cost, JtJ = _gauss_newton(np.stack(start, -1), layout, px, extent)
+    params, cost, JtJ, residual, z = _gauss_newton(np.stack(start, -1), layout, px, extent)
     n = np.stack([np.cos(params[:, _ALPHA]), np.sin(params[:, _ALPHA])], -1)
     # The pixels that measured something: a clipped one mostly did not (its model past the
     # clip, no residual), so the residual variance is over the others.
@@ -739,11 +773,10 @@ def _fit_edges(
     ok &= (blur > _BLUR_RANGE[0]) & (blur < _BLUR_RANGE[1])
     ok &= (contrast > _MIN_CONTRAST) & (rms < _MAX_RMS_SHARE * contrast)
     line_cov = _line_covariance(JtJ, cost, measured, n, origin)
-    if band.pixel is not None:
-        final = _evaluate(params, layout.owner, layout.first_block, px)
-        residual = final.residual.reshape(-1)[layout.dest].astype(np.float64)
-        flat = np.abs(final.z.reshape(-1)[layout.dest]) > _FLAT_Z
-        factor = _correlation_inflation(residual, band.edge, band.pixel, n_edges, flat)
+    if band.neighbours is not None:
+        flat = np.abs(z.reshape(-1)[layout.dest]) > _FLAT_Z
+        final = residual.reshape(-1)[layout.dest].astype(np.float64)
+        factor = _correlation_inflation(final, band.edge, band.neighbours, n_edges, flat)
         line_cov *= factor[:, None, None]
     ok &= np.isfinite(line_cov).all(axis=(1, 2))
     return _Fit(

@@ -677,7 +677,7 @@ def test_edge_fit_covariance_counts_jpegs_correlated_residuals(
 ) -> None:
     """On the ``small`` renders (JPEG 80) neighbouring residuals correlate, so the edge fit's
     independent-pixel covariance is too small: on these 20 scenes the corners' chi-square per
-    degree of freedom against the truth is 2.14 without the scaling, and 1.51 scaled by the
+    degree of freedom against the truth is 2.14 without the scaling, and 1.41 scaled by the
     correlation on each side's flat part."""
     from data_synth.evaluate import corner_chi2, detector_for, match_detections
     from data_synth.presets import make_scenes
