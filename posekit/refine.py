@@ -688,9 +688,10 @@ def _correlation_inflation(
     flat: npt.NDArray[np.bool_],
 ) -> FloatArray:
     """Per edge (E,), how much more its line varies than independent pixels' residuals make
-    it: ``1 + rho``, ``rho`` the residuals' correlation with their ``neighbours`` (across and
-    along the line, which together are the right and lower neighbours; 0 to
-    ``2 MAX_CORRELATION``), as ``posekit.template`` scales its fit's, but over the band's
+    it: ``1 + 2 rho``, ``rho`` the residuals' mean correlation with their ``neighbours``
+    (across and along the line, the right and lower neighbours together, so ``2 rho`` stands
+    for ``rho_x + rho_y``; clipped to 0 to ``2 MAX_CORRELATION``), as ``posekit.template``
+    scales its fit's, but over the band's
     ``flat`` pixels only (more than ``_FLAT_Z`` blur widths from the edge). There the image's
     own correlation (JPEG's) shows; the misfit at the edge correlates neighbours too, but
     does not move the line (docs/conventions.md)."""
@@ -702,7 +703,7 @@ def _correlation_inflation(
     pairs = np.bincount(edge[mine], minlength=n_edges)
     with np.errstate(all="ignore"):
         rho = np.where((pairs > 0) & (power > 0), products / np.maximum(pairs, 1) / power, 0.0)
-    # Half the pairs are across the line and half along it: rho_x + rho_y is twice their mean.
+    # About half the pairs are across the line and half along it.
     return 1.0 + np.clip(2.0 * rho, 0.0, 2.0 * MAX_CORRELATION)
 
 
