@@ -114,12 +114,12 @@ class _Band(NamedTuple):
     values: FloatArray  # (P,) intensities
     edge: npt.NDArray[np.intp]  # (P,) the segment of each pixel, sorted
     tau: FloatArray  # (P,) position along the segment, -1 at p to 1 at q
+    #: (M, 2) pairs of pixels of one segment that are image neighbours (across the line
+    #: within a run, or along it between runs; ``_neighbour_pairs``).
+    neighbours: npt.NDArray[np.intp]
     #: (P,) +1 where a pixel is at its image's brightest value, -1 at its darkest, else 0;
     #: None where no pixel is (:data:`_CLIPPED_AT`).
     clipped: npt.NDArray[np.int8] | None = None
-    #: (M, 2) pairs of pixels of one segment that are image neighbours (across the line
-    #: within a run, or along it between runs); None where not recorded.
-    neighbours: npt.NDArray[np.intp] | None = None
 
 
 def _band(
@@ -230,7 +230,7 @@ def _band(
             clipped[part] -= values[part] <= limits[0]
     coords, tau = np.stack([x[keep], y[keep]], -1), 2.0 * tau[keep] - 1.0
     neighbours = _neighbour_pairs(keep, step_edge, stride, b_line)
-    return _Band(coords, values, edge, tau, clipped if clipped.any() else None, neighbours)
+    return _Band(coords, values, edge, tau, neighbours, clipped if clipped.any() else None)
 
 
 def _neighbour_pairs(
@@ -673,8 +673,8 @@ def _line_covariance(
     return result
 
 
-#: The largest neighbour correlation of an edge's residuals that ``_correlation_inflation``
-#: counts.
+#: The largest neighbour correlation of residuals a covariance is scaled for, per direction
+#: (here and in ``posekit.template``).
 MAX_CORRELATION = 0.8
 #: Pixels further than this many blur widths from the fitted edge are its flat part.
 _FLAT_Z = 2.0
@@ -774,11 +774,10 @@ def _fit_edges(
     ok &= (blur > _BLUR_RANGE[0]) & (blur < _BLUR_RANGE[1])
     ok &= (contrast > _MIN_CONTRAST) & (rms < _MAX_RMS_SHARE * contrast)
     line_cov = _line_covariance(JtJ, cost, measured, n, origin)
-    if band.neighbours is not None:
-        flat = np.abs(z.reshape(-1)[layout.dest]) > _FLAT_Z
-        final = residual.reshape(-1)[layout.dest].astype(np.float64)
-        factor = _correlation_inflation(final, band.edge, band.neighbours, n_edges, flat)
-        line_cov *= factor[:, None, None]
+    flat = np.abs(z.reshape(-1)[layout.dest]) > _FLAT_Z
+    final = residual.reshape(-1)[layout.dest].astype(np.float64)
+    factor = _correlation_inflation(final, band.edge, band.neighbours, n_edges, flat)
+    line_cov *= factor[:, None, None]
     ok &= np.isfinite(line_cov).all(axis=(1, 2))
     return _Fit(
         n, params[:, _RHO] + (n * origin).sum(-1), params[:, _S], params[:, _B0], ok, line_cov

@@ -49,7 +49,7 @@ import numpy.typing as npt
 
 from posekit.camera import Camera, corners_jacobian
 from posekit.errors import InvalidInputError
-from posekit.refine import _CLIPPED_AT, _gauss_cdf, square_homographies
+from posekit.refine import _CLIPPED_AT, MAX_CORRELATION, _gauss_cdf, square_homographies
 from posekit.validation import FloatArray
 
 __all__ = [
@@ -81,8 +81,6 @@ MAX_RMS_SHARE = 0.25
 MIN_CONTRAST = 10.0
 #: A fit that moves a corner further than this share of a cell from its start is refused.
 MAX_SHIFT_CELLS = 0.75
-#: The largest neighbour correlation of residuals the covariance is scaled for.
-MAX_CORRELATION = 0.8
 #: Fewest pixels a fit needs: more than a few per parameter.
 MIN_PIXELS = 60
 
