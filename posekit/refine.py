@@ -21,8 +21,9 @@ outwards; with them the fit works down to cells of ``MIN_CELL_PX_KNOWN`` px (3.5
 otherwise). The cells' places along a side come through the tag's homography where a tilted
 tag's perspective or shear moves them (``PERSPECTIVE_CELLS``). The corners are the
 intersections of neighbouring lines. The band is kept narrower than one cell of the tag
-(for a plain step, narrower than the border is deep across the side, which a tilted tag
-foreshortens), and it stops short of the corners, where the neighbouring side blurs in.
+and than the border is deep across the side (which a tilted tag foreshortens), and it stops
+short of the corners, where the neighbouring side blurs in. The neighbours' steps are
+modelled for cells under ``MODEL_CELL_PX``; above it they lie past the band.
 With lens distortion the pixel coordinates are undistorted first, so the sides are straight
 where they are fitted. A pixel at its image's limit (0 or 255 in 8 bits) is
 clipped, not measured: where the model is past the limit it has no residual, so a white
@@ -77,6 +78,13 @@ MIN_CELL_PX = 3.5
 #: on `far` renders); at 2.0 px the `crowded` regression set's range p95 rose from 0.060 to
 #: 0.091 % (3 tags, whose corners and rotations got better, their ranges worse).
 MIN_CELL_PX_KNOWN = 2.8
+#: Tags whose cells are known are fitted with them modelled below this cell size (pixels):
+#: the band reaches 3 px at most, so from here on the data cells' and the quiet zone's steps
+#: lie more than three blur widths (0.8-1 px) past it. Between 3.5 and 6 px the plain step
+#: left them in the band's edge: on noise-free renders (cells 3.6-4.5 px, tilt up to 30 deg)
+#: corners 0.014-0.024 px off and 0.003-0.008 px inward, against 0.008-0.014 px and
+#: 0.0015-0.004 px modelled.
+MODEL_CELL_PX = 6.0
 #: Tags whose cells are modelled: where a pixel's place along its side and its place on the
 #: tag (through the tag's homography) put it more than this many cells apart, the cells'
 #: steps are placed by the homography (:func:`_known_steps`).
@@ -912,9 +920,10 @@ def refine_quads_many(
     fit's fixed cost is paid once.
 
     ``cells``, per image and per tag, is the decoded tag as printed (``printed_cells``: True
-    = white, quiet zone included) or None. Tags with cells under ``MIN_CELL_PX`` whose cells
-    are given are fitted with their data cells and quiet zone edge modelled, down to
-    ``MIN_CELL_PX_KNOWN`` (the module docstring); the others with the plain step."""
+    = white, quiet zone included) or None. Tags with cells under ``MODEL_CELL_PX`` whose
+    cells are given are fitted with their data cells and quiet zone edge modelled, down to
+    ``MIN_CELL_PX_KNOWN`` (the module docstring); the others with the plain step, down to
+    ``MIN_CELL_PX``."""
     quads_per_image = [np.asarray(c, dtype=np.float64).reshape(-1, 4, 2) for c in corners]
     sizes = [len(q) for q in quads_per_image]
     if sum(sizes) == 0:
@@ -924,11 +933,10 @@ def refine_quads_many(
     sides = np.linalg.norm(np.roll(quads, -1, axis=1) - quads, axis=2)  # (T, 4), image px
     across = np.concatenate([np.asarray(c, dtype=np.float64).reshape(-1) for c in width_at_border])
     cell_px = sides.min(axis=1) / across
-    # The cells are modelled where the band cannot clear them (cells under MIN_CELL_PX);
-    # above, the plain step measured as well or better (range p95 on four presets).
+    # The cells are modelled where their steps reach the band (cells under MODEL_CELL_PX).
     printed = [
         c if small else None
-        for c, small in zip(_printed_cells(cells, sizes), cell_px < MIN_CELL_PX, strict=True)
+        for c, small in zip(_printed_cells(cells, sizes), cell_px < MODEL_CELL_PX, strict=True)
     ]
     # Tags with cells smaller than the fit takes are not fitted at all (each side's fit is its
     # own, so leaving them out changes no other): on real photos most of the small tags.
@@ -966,11 +974,13 @@ def _fit_tags(
     # pixels per image pixel across each side (1 without distortion; 3 and more at the rim
     # of a fisheye image).
     scale = _scale_across(quads, use_camera)  # (T, 4)
-    # The band is narrower than the cells next to it: the tag's smallest cell and, for a
-    # plain step (the cells not modelled), the border's depth across the side where it is
-    # shallowest, in image pixels. A tilted tag's cells are foreshortened across its long
-    # sides, most at their far ends: there a band as wide as the shortest side's cells
-    # reached into the data cells.
+    # The band is narrower than the cells next to it: the tag's smallest cell and the
+    # border's depth across the side where it is shallowest, in image pixels. A tilted tag's
+    # cells are foreshortened across its long sides, most at their far ends: there a band as
+    # wide as the shortest side's cells reached into the data cells, and, where they are
+    # modelled, past the step back to white that the model places (a tag16h5 at 47 deg, 3.8 px
+    # cells: rotation 0.09 deg with the plain step, 0.20 modelled, 0.17 with the band kept
+    # inside the border).
     p = ideal.reshape(-1, 2)
     q = np.roll(ideal, -1, axis=1).reshape(-1, 2)
     along = q - p
@@ -980,12 +990,9 @@ def _fit_tags(
     inward = (normal * centre).sum(-1) - rho > 0
     normal = np.where(inward[:, None], -normal, normal)  # out of the tag
     rho = np.where(inward, -rho, rho)
-    clear_px = np.repeat(cell_px[:, None], 4, axis=1)
-    plain = np.array([c is None for c in printed])
-    if plain.any():
-        into = -normal.reshape(-1, 4, 2)[plain]
-        depth = _border_depth(ideal[plain], across[plain], into) / scale[plain]
-        clear_px[plain] = np.fmin(clear_px[plain], depth)  # NaN for a degenerate quad
+    into = -normal.reshape(-1, 4, 2)
+    depth = _border_depth(ideal, across, into) / scale
+    clear_px = np.fmin(cell_px[:, None], depth)  # NaN for a degenerate quad
     scale = scale.reshape(-1)
     edge_width = np.clip(0.8 * clear_px, 1.2, 3.0).reshape(-1) * scale
     margin = 0.5 * edge_width + scale

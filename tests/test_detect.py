@@ -633,10 +633,10 @@ def _tilted_views(tilt_deg: tuple[float, float], distance: float) -> list[float]
 
 
 def test_a_tilted_tags_band_stays_clear_of_its_foreshortened_border() -> None:
-    """Tilted 50 and 40 degrees at 1.4 m, the tag's shortest side has 3.7 px cells (a plain
-    step, its cells not modelled), but across its long sides the border is 2.8 px deep at
-    the far end: a band as wide as the shortest side's cells reached into the data cells
-    (0.088-0.104 px RMS before, measured). The band now stays within the border's depth."""
+    """Tilted 50 and 40 degrees at 1.4 m, the tag's shortest side has 3.7 px cells, but
+    across its long sides the border is 2.8 px deep at the far end: a band as wide as the
+    shortest side's cells reached into the data cells (0.088-0.104 px RMS before, measured,
+    with the plain step). The band now stays within the border's depth."""
     errors = _tilted_views((50.0, 40.0), 1.4)
     assert np.mean(errors) < 0.07, errors  # 0.057 measured
 
@@ -649,6 +649,43 @@ def test_a_tilted_small_tags_cells_are_placed_through_its_homography() -> None:
     cells are (0.019-0.036 px)."""
     errors = _tilted_views((55.0, 30.0), 1.4)
     assert np.mean(errors) < 0.045, errors  # 0.025 measured
+
+
+def test_tags_with_cells_up_to_6_px_are_fitted_with_their_neighbours_steps(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Cells of 3.6-5 px: the band reaches 0.8 of a cell into the border and out into the
+    quiet zone, where the first data row's step back to white and the quiet zone's outer
+    edge still blur into it. The plain step left their tails in the fit; with the cells
+    modelled (``MODEL_CELL_PX``, 6 px) the corners are a third closer. Noise 0.5, and the
+    blur before the pixels integrate, as a lens blurs, so that what is left is the fit's own
+    error."""
+    import posekit.refine
+    from data_synth.render import render_scene
+
+    def errors() -> float:
+        out = []
+        for k, cell_px in enumerate((3.7, 4.0, 4.4, 4.8) * 3):
+            tag = tag_spec(
+                tag_id=11 + k,
+                size=0.06,
+                distance=900.0 * 0.06 / 8 / cell_px,
+                tilt_deg=(25.0 - 4 * k, 15.0 + 3 * k),
+                spin_deg=7.0 + 29 * k,
+            )
+            spec = SceneSpec(
+                1280, 720, CAMERA, (tag,), seed=k, blur_sigma=0.8, noise_sigma=0.5, blur_first=True
+            )
+            image, (truth,) = render_scene(spec)
+            (found,) = posekit.detect(image, camera=spec.camera_model(), tag_size=0.06)
+            assert found.refined
+            out.append(float(np.linalg.norm(found.corners - truth.corners, axis=1).mean()))
+        return float(np.mean(out))
+
+    modelled = errors()
+    monkeypatch.setattr(posekit.refine, "MODEL_CELL_PX", posekit.refine.MIN_CELL_PX)
+    plain = errors()
+    assert modelled < 0.75 * plain, (modelled, plain)  # 0.0111 against 0.0175 px measured
 
 
 @pytest.mark.parametrize("with_cells", [False, True])
