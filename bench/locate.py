@@ -20,7 +20,12 @@ Run: ``.venv/bin/python bench/locate.py [--scenes 40] [--noise-renders 200] [--b
    Mahalanobis distance squared <= 8.02, the 95.45 % point of a chi-square of 3 degrees of
    freedom; target 0.90-0.99), split by the tags' cell size in pixels, with the error along
    the line of sight over its reported sigma (a mean away from 0 is a bias the covariance
-   does not hold) and the lateral Mahalanobis distance squared per degree of freedom.
+   does not hold) and the lateral Mahalanobis distance squared per degree of freedom. Twice:
+   on renders that blur the integrated pixels, as the presets do, and on renders blurred
+   before the pixels integrate, as a lens does (``SceneSpec.blur_first``). The first moves
+   an edge along a pixel row or column by up to 0.03 px with its sub-pixel phase
+   (``data_synth.render``, "Blur"): an error no covariance from the residuals holds, and on
+   these boards the larger part of what keeps the first figure under 0.90.
 """
 
 from __future__ import annotations
@@ -202,7 +207,19 @@ def covariance(renders: int) -> None:
 CHI2_3_2SIGMA = 8.0249
 
 
-def small_boards(scenes: int) -> None:
+def small_boards(scenes: int, blur_first: bool) -> None:
+    """Case 5 on renders that blur the integrated pixels (``blur_first`` False, as the
+    presets render) or that blur before the pixels integrate, as a lens does."""
+    was, BLUR_FIRST[0] = BLUR_FIRST[0], blur_first
+    try:
+        _small_boards(
+            scenes, "blurred before the pixels integrate" if blur_first else "pixels blurred"
+        )
+    finally:
+        BLUR_FIRST[0] = was
+
+
+def _small_boards(scenes: int, render_name: str) -> None:
     rng = np.random.default_rng(5)
     size = 0.10
     tags = [
@@ -247,8 +264,8 @@ def small_boards(scenes: int) -> None:
     table = np.array(rows)
     print(
         f"5. 3x3 boards of {size:g} m tags at 1-3.5 m, up to 60 deg off the normal, {len(table)} "
-        f"scenes: camera position within its 2-sigma region in {table[:, 1].mean():.3f} "
-        "(target 0.90-0.99)"
+        f"scenes ({render_name}): camera position within its 2-sigma region in "
+        f"{table[:, 1].mean():.3f} (target 0.90-0.99)"
     )
     for low, high in ((0.0, 4.5), (4.5, 6.0), (6.0, np.inf)):
         part = table[(table[:, 0] >= low) & (table[:, 0] < high)]
@@ -303,7 +320,8 @@ def main() -> None:
     parser.add_argument(
         "--blur-first",
         action="store_true",
-        help="render with SceneSpec.blur_first (the lens blurs before the pixels integrate)",
+        help="render cases 1-4 with SceneSpec.blur_first (the lens blurs before the pixels "
+        "integrate); case 5 runs both ways",
     )
     parser.add_argument(
         "--refine",
@@ -317,14 +335,13 @@ def main() -> None:
     args = parser.parse_args()
     BLUR_FIRST[0] = args.blur_first
     REFINE[0] = args.refine
-    if args.only_boards:
-        small_boards(args.board_scenes)
-        return
-    boards(args.scenes)
-    moved_tag(args.scenes)
-    covariance(args.noise_renders)
-    body(args.scenes)
-    small_boards(args.board_scenes)
+    if not args.only_boards:
+        boards(args.scenes)
+        moved_tag(args.scenes)
+        covariance(args.noise_renders)
+        body(args.scenes)
+    for blur_first in (False, True):
+        small_boards(args.board_scenes, blur_first)
 
 
 if __name__ == "__main__":

@@ -74,10 +74,16 @@ _TOLERANCE_PX = 5e-4
 #: the band cannot avoid the data bits.
 MIN_CELL_PX = 3.5
 #: The same for tags whose cells are known, so that the fit models the data cells and the
-#: quiet zone's edge. Below it a small inward bias remains (-0.01 to -0.02 px at 2-2.8 px cells
-#: on `far` renders); at 2.0 px the `crowded` regression set's range p95 rose from 0.060 to
-#: 0.091 % (3 tags, whose corners and rotations got better, their ranges worse).
-MIN_CELL_PX_KNOWN = 2.8
+#: quiet zone's edge. Since the cells are modelled up to ``MODEL_CELL_PX`` and every band
+#: stays within the border, the fit beats the detector's corners well below the 2.8 px this
+#: was: on renders blurred before the pixels integrate (noise 3, tilt up to 30 deg), corners
+#: of 2.3-2.7 px cells 0.026-0.060 px off fitted, 0.09-0.15 px left to the detector. From 2.8
+#: to 2.4 px the `far` regression set's corner median fell from 0.026 to 0.022 px, its p95
+#: from 0.225 to 0.161 px, its range p95 from 0.60 to 0.37 %. At 2.0 px the `far` figures
+#: gain more (corner p95 0.074 px), but ``refine="template"``, which starts from these
+#: corners, moves by more than its thresholds' margins on the tags of 2.0-2.4 px cells (its
+#: pixels are chosen by its start): up on some seeds, down on others, not a bias.
+MIN_CELL_PX_KNOWN = 2.4
 #: Tags whose cells are known are fitted with them modelled below this cell size (pixels):
 #: the band reaches 3 px at most, so from here on the data cells' and the quiet zone's steps
 #: lie more than three blur widths (0.8-1 px) past it. Between 3.5 and 6 px the plain step

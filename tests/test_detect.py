@@ -451,7 +451,10 @@ def test_straightening_undoes_a_line_fit_on_curved_sides() -> None:
 @pytest.fixture(scope="module")
 def fisheye_room() -> tuple:
     """12 fisheye room views (fx 620): the camera, each view's truth, and its detections
-    with and without the edge fit."""
+    with and without the edge fit. The fit takes cells down to 2.8 px here, its limit until
+    December 2026, so that the 20 smallest tags keep the library's corners (2.4 px would
+    leave 8): the tests on them are about those corners."""
+    import posekit.refine
     from data_synth.render import render_scene
     from data_synth.room import room_specs
     from data_synth.spec import CameraSpec
@@ -463,9 +466,11 @@ def fisheye_room() -> tuple:
     detector = Detector(("tag36h11", "tag25h9"), camera=model, tag_sizes=sizes)
     library = Detector(("tag36h11", "tag25h9"), camera=model, tag_sizes=sizes, refine=False)
     views = []
-    for spec in specs:
-        image, truths = render_scene(spec)
-        views.append((truths, detector.detect(image), library.detect(image)))
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(posekit.refine, "MIN_CELL_PX_KNOWN", 2.8)
+        for spec in specs:
+            image, truths = render_scene(spec)
+            views.append((truths, detector.detect(image), library.detect(image)))
     return model, views
 
 
@@ -498,8 +503,8 @@ def test_unrefined_corner_covariance_follows_the_lens(fisheye_room: tuple) -> No
     distance (the pose takes 6 of the 8 degrees of freedom). Against the truth their
     chi-square per degree of freedom has median 1.7 (2.6 with sigma the RMS distance itself;
     2.9 when it was isotropic in ideal pixels, where the fisheye rim stretches errors 2-3x).
-    The fit takes cells down to 2.8 px for families whose cells it knows, so 20 tags of these
-    views are left unrefined, the smallest."""
+    The fit takes cells down to 2.8 px in these views (the fixture), so 20 tags are left
+    unrefined, the smallest."""
     from data_synth.evaluate import match_detections
     from posekit.pose import corner_covariance_ideal
 
