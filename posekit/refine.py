@@ -22,8 +22,10 @@ otherwise). The cells' places along a side come through the tag's homography whe
 tag's perspective or shear moves them (``PERSPECTIVE_CELLS``). The corners are the
 intersections of neighbouring lines. The band is kept narrower than one cell of the tag
 and than the border is deep across the side (which a tilted tag foreshortens), and it stops
-short of the corners, where the neighbouring side blurs in. The neighbours' steps are
-modelled for cells under ``MODEL_CELL_PX``; above it they lie past the band.
+short of the corners, where the neighbouring side blurs in; at a steep view's acute and
+obtuse corners (``ACUTE_COS``) it keeps as far from the neighbouring side's line. The
+neighbours' steps are modelled for cells under ``MODEL_CELL_PX``; above it they lie past
+the band.
 With lens distortion the pixel coordinates are undistorted first, so the sides are straight
 where they are fitted. A pixel at its image's limit (0 or 255 in 8 bits) is
 clipped, not measured: where the model is past the limit it has no residual, so a white
@@ -91,6 +93,15 @@ MIN_CELL_PX_KNOWN = 2.4
 #: corners 0.014-0.024 px off and 0.003-0.008 px inward, against 0.008-0.014 px and
 #: 0.0015-0.004 px modelled.
 MODEL_CELL_PX = 6.0
+#: At a corner whose sides meet at an angle with ``|cos| >= ACUTE_COS`` (sharper than 60 or
+#: blunter than 120 degrees: a steep view's), each side's band also keeps its margin from the
+#: neighbouring side's line, whose blurred step reaches further along the side than the
+#: margin there. On `oblique` (tilt 60-80 deg) noise-free renders the sides' ends were
+#: 0.082 px RMS off each other's truth, 0.017 px kept clear; the regression set's range p95
+#: fell from 0.24 to 0.040 % and `fisheye`'s from 0.17 to 0.054 %. At every corner (0) or
+#: from 0.25, the milder views' bands lost pixels for no gain: `standard`'s range median
+#: rose from 0.0065 to 0.0080 %, `tag16h5`'s range p95 from 0.079 to 0.090-0.095 %.
+ACUTE_COS = 0.5
 #: Tags whose cells are modelled: where a pixel's place along its side and its place on the
 #: tag (through the tag's homography) put it more than this many cells apart, the cells'
 #: steps are placed by the homography (:func:`_known_steps`).
@@ -144,14 +155,20 @@ def _band(
     width: FloatArray,
     margin: FloatArray,
     camera: Camera | None,
+    ends: FloatArray,
 ) -> _Band:
     """Pixels near each segment p_e q_e (E segments, ideal coordinates) of image ``image[e]``.
 
     Pixels are enumerated in the image along the segment's major axis, a run of rows (or
     columns) across the line per step; the steps of all segments are laid end to end, so no
-    segment is padded to another's length. Segments come grouped by image. Returns, flat
-    over all usable pixels P, their ideal coordinates (P, 2), intensities (P,), segment index
-    (P,), sorted, and position along the segment (P,), -1 at p to 1 at q.
+    segment is padded to another's length. Segments come grouped by image. A pixel is kept
+    within ``width`` of the line, ``margin`` or more from both ends along it and from both
+    lines ``ends`` (E, 2, 3), the neighbouring sides' at p and at q as ``(nx, ny, c)`` with
+    ``n . x = c`` and n a unit vector: near a tag's acute corner, as a steep view makes
+    them, the neighbouring side's blurred step reaches further along the segment than
+    ``margin``. Returns, flat over all usable pixels P, their ideal coordinates (P, 2),
+    intensities (P,), segment index (P,), sorted, and position along the segment (P,), -1 at
+    p to 1 at q.
     """
     n = len(p)
     if camera is not None:
@@ -229,6 +246,11 @@ def _band(
         ]
     lo = (margin / length)[step_edge][:, None]
     keep = inside & (np.abs(dist) <= width[step_edge][:, None]) & (tau >= lo) & (tau <= 1.0 - lo)
+    # x, y are ideal coordinates here (with a lens, undistorted above).
+    clear = margin[step_edge][:, None]
+    for end in range(2):
+        line = ends[step_edge, end]
+        keep &= np.abs(x * line[:, :1] + y * line[:, 1:2] - line[:, 2:]) >= clear
     flat = flat[keep].astype(np.intp)
     edge = np.broadcast_to(step_edge[:, None], keep.shape)[keep]
     values = np.empty(len(edge))
@@ -1002,7 +1024,9 @@ def _fit_tags(
     scale = scale.reshape(-1)
     edge_width = np.clip(0.8 * clear_px, 1.2, 3.0).reshape(-1) * scale
     margin = 0.5 * edge_width + scale
-    band = _band(grays, np.repeat(image, 4), p, q, edge_width, margin, use_camera)
+    band = _band(
+        grays, np.repeat(image, 4), p, q, edge_width, margin, use_camera, _neighbour_lines(p, q)
+    )
     steps = _known_steps(band, ideal, normal, printed, across, _BLUR_START_PX * scale)
     fit = _fit_edges(band, normal, rho, scale, steps)
     blur = (fit.blur / scale).reshape(-1, 4)  # image pixels
@@ -1030,6 +1054,25 @@ def _fit_tags(
         )
         for i in range(len(quads))
     ]
+
+
+def _neighbour_lines(p: FloatArray, q: FloatArray) -> FloatArray:
+    """(4 T, 2, 3): for each side p q of T quads (4 T, 2 each, a quad's sides in order), the
+    lines of the sides before it (through p) and after it (through q), as ``(nx, ny, c)``
+    with ``n . x = c`` and n a unit vector; c is infinite where the corner is within
+    ``ACUTE_COS`` of a right angle."""
+    along = q - p
+    normal = np.stack([along[:, 1], -along[:, 0]], -1)
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+    lines = np.concatenate([normal, (normal * p).sum(-1, keepdims=True)], -1).reshape(-1, 4, 3)
+    out: FloatArray = np.stack(
+        [np.roll(lines, 1, axis=1).reshape(-1, 3), np.roll(lines, -1, axis=1).reshape(-1, 3)], 1
+    )
+    # Only a corner sharper (or blunter) than ACUTE_COS says holds its neighbour's line: at
+    # the others it moves out of every band's reach.
+    cos = np.abs((out[:, :, :2] * normal[:, None, :]).sum(-1))
+    out[:, :, 2] += np.where(cos < ACUTE_COS, np.inf, 0.0)
+    return out
 
 
 def _printed_cells(

@@ -693,6 +693,43 @@ def test_tags_with_cells_up_to_6_px_are_fitted_with_their_neighbours_steps(
     assert modelled < 0.75 * plain, (modelled, plain)  # 0.0111 against 0.0175 px measured
 
 
+def test_a_steep_tags_acute_corners_no_longer_bend_its_sides(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Seen 65-75 degrees off its normal, a tag's corners in the image are acute, and the
+    neighbouring side's blurred step reaches along a side further than the band's margin
+    from the corner. The band now also keeps that margin from the neighbouring sides' lines;
+    without it (the lines moved out of reach) the corners are several times further off.
+    Noise 0.5 and the blur before the pixels integrate, so that what is left is the fit's
+    own error."""
+    import posekit.refine
+    from data_synth.render import render_scene
+
+    def rms() -> float:
+        errors = []
+        for k in range(8):
+            tag = tag_spec(
+                tag_id=20 + k, distance=0.9, tilt_deg=(65.0 + 10 * (k % 2), 8.0), spin_deg=23 * k
+            )
+            spec = SceneSpec(
+                1280, 720, CAMERA, (tag,), seed=k, blur_sigma=0.8, noise_sigma=0.5, blur_first=True
+            )
+            image, (truth,) = render_scene(spec)
+            (found,) = posekit.detect(image, camera=spec.camera_model(), tag_size=0.16)
+            assert found.refined
+            errors.append(float(np.sqrt(np.mean((found.corners - truth.corners) ** 2))))
+        return float(np.mean(errors))
+
+    kept_clear = rms()
+    lines = posekit.refine._neighbour_lines
+    monkeypatch.setattr(
+        posekit.refine,
+        "_neighbour_lines",
+        lambda p, q: lines(p, q) + np.array([0.0, 0.0, 1e9]),  # every pixel far from them
+    )
+    assert kept_clear < 0.6 * rms(), kept_clear  # 0.0024 against 0.0086 px measured
+
+
 @pytest.mark.parametrize("with_cells", [False, True])
 def test_a_quad_with_its_corners_on_a_line_is_refused_not_an_error(with_cells: bool) -> None:
     """The edge fit places a tag's cells through its homography, which a quad with its
