@@ -246,11 +246,14 @@ def _band(
         ]
     lo = (margin / length)[step_edge][:, None]
     keep = inside & (np.abs(dist) <= width[step_edge][:, None]) & (tau >= lo) & (tau <= 1.0 - lo)
-    # x, y are ideal coordinates here (with a lens, undistorted above).
-    clear = margin[step_edge][:, None]
+    # x, y are ideal coordinates here (with a lens, undistorted above). Only the runs of
+    # segments with a neighbour's line in reach (a steep corner's) are measured against it.
     for end in range(2):
-        line = ends[step_edge, end]
-        keep &= np.abs(x * line[:, :1] + y * line[:, 1:2] - line[:, 2:]) >= clear
+        rows = np.flatnonzero(np.isfinite(ends[step_edge, end, 2]))
+        if len(rows):
+            line = ends[step_edge[rows], end]
+            distance = np.abs(x[rows] * line[:, :1] + y[rows] * line[:, 1:2] - line[:, 2:])
+            keep[rows] &= distance >= margin[step_edge[rows]][:, None]
     flat = flat[keep].astype(np.intp)
     edge = np.broadcast_to(step_edge[:, None], keep.shape)[keep]
     values = np.empty(len(edge))
@@ -1025,7 +1028,14 @@ def _fit_tags(
     edge_width = np.clip(0.8 * clear_px, 1.2, 3.0).reshape(-1) * scale
     margin = 0.5 * edge_width + scale
     band = _band(
-        grays, np.repeat(image, 4), p, q, edge_width, margin, use_camera, _neighbour_lines(p, q)
+        grays,
+        np.repeat(image, 4),
+        p,
+        q,
+        edge_width,
+        margin,
+        use_camera,
+        _neighbour_lines(normal, rho),
     )
     steps = _known_steps(band, ideal, normal, printed, across, _BLUR_START_PX * scale)
     fit = _fit_edges(band, normal, rho, scale, steps)
@@ -1056,22 +1066,18 @@ def _fit_tags(
     ]
 
 
-def _neighbour_lines(p: FloatArray, q: FloatArray) -> FloatArray:
-    """(4 T, 2, 3): for each side p q of T quads (4 T, 2 each, a quad's sides in order), the
-    lines of the sides before it (through p) and after it (through q), as ``(nx, ny, c)``
-    with ``n . x = c`` and n a unit vector; c is infinite where the corner is within
-    ``ACUTE_COS`` of a right angle."""
-    along = q - p
-    normal = np.stack([along[:, 1], -along[:, 0]], -1)
-    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
-    lines = np.concatenate([normal, (normal * p).sum(-1, keepdims=True)], -1).reshape(-1, 4, 3)
+def _neighbour_lines(normal: FloatArray, rho: FloatArray) -> FloatArray:
+    """(4 T, 2, 3): for each side of T quads, given as lines ``normal . x = rho`` (4 T, a
+    quad's sides in order, ``normal`` unit), the lines of the sides before it (through its
+    first corner) and after it (through its second), as ``(nx, ny, c)``; ``(0, 0, inf)``,
+    out of every band's reach, where the corner is within ``ACUTE_COS`` of a right angle (or
+    a side is degenerate)."""
+    lines = np.concatenate([normal, rho[:, None]], -1).reshape(-1, 4, 3)
     out: FloatArray = np.stack(
         [np.roll(lines, 1, axis=1).reshape(-1, 3), np.roll(lines, -1, axis=1).reshape(-1, 3)], 1
     )
-    # Only a corner sharper (or blunter) than ACUTE_COS says holds its neighbour's line: at
-    # the others it moves out of every band's reach.
     cos = np.abs((out[:, :, :2] * normal[:, None, :]).sum(-1))
-    out[:, :, 2] += np.where(cos < ACUTE_COS, np.inf, 0.0)
+    out[~(cos >= ACUTE_COS)] = (0.0, 0.0, np.inf)  # NaN for a degenerate side: far too
     return out
 
 
