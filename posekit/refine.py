@@ -7,7 +7,10 @@ damped Gauss-Newton on their own intensities (no interpolation), with the model
     z = (n . x - rho) / s
 
 a straight step from level A (the black border) to A + B (the white quiet zone), blurred by a
-Gaussian of width s (Phi the normal CDF); A and B vary linearly along the side. When the
+Gaussian of width s (Phi the normal CDF); A and B vary linearly along the side. Each side is
+fitted with its own A and B first; then all four again with the tag's, a plane each over the
+image through all four sides' (``POOL_LEVELS``), which a side's line no longer trades
+against. When the
 decoded tag's cells are known (``posekit.families.printed_cells``) the model also holds the
 steps its neighbours put in the band, which a small tag's band cannot avoid:
 
@@ -106,6 +109,16 @@ ACUTE_COS = 0.5
 #: tag (through the tag's homography) put it more than this many cells apart, the cells'
 #: steps are placed by the homography (:func:`_known_steps`).
 PERSPECTIVE_CELLS = 0.3
+#: A tag's four sides share its black level and its step to white, each a plane over the
+#: image (a light gradient): each side is fitted once with its own levels, and again with
+#: the tag's, the planes that fit all four sides' levels best (:func:`_pooled_levels`). A
+#: side's own levels trade off against its line where its band is narrow: on the `small`
+#: renders holding them known would leave 0.63 of the line's noise. Pooled, on the
+#: regression sets, corner medians fell by 10-30 % on every preset (`small` 0.059 to 0.042 px,
+#: `standard` 0.0118 to 0.0108) and rotation medians by 10-50 % (`standard` 0.028 to 0.019
+#: deg); the shared levels' error moves the four sides together, and the corner covariance
+#: says so (:func:`_corner_covariance`).
+POOL_LEVELS = True
 #: Largest corner move accepted from a fit (pixels). The detectors are better than this, but
 #: at the rim of a fisheye image (straight lines in a curved image) only just.
 MAX_SHIFT_PX = 2.0
@@ -480,11 +493,17 @@ class _Fit(NamedTuple):
     contrast: FloatArray  # (E,) step height B0
     ok: npt.NDArray[np.bool_]  # (E,) usable
     line_cov: FloatArray  # (E, 2, 2) of (angle, rho)
+    #: (E, 2, 6): the lines' share of their tag's pooled levels' uncertainty (see
+    #: :func:`_line_covariance`), 0 where the levels are the edge's own.
+    line_shared: FloatArray
 
 
 #: Parameters of the edge model, in this order.
 _ALPHA, _RHO, _A0, _A1, _B0, _B1, _S, _C = range(8)
 _N = 8
+#: The levels (A0, A1, B0, B1), and the parameters each edge keeps its own of.
+_LEVELS = np.array([_A0, _A1, _B0, _B1])
+_OWN = np.array([_ALPHA, _RHO, _S, _C])
 #: Levenberg-Marquardt damping: start, floor, and the factor it moves by per step.
 _DAMPING_START = 1e-3
 _DAMPING_FLOOR = 1e-9
@@ -590,13 +609,18 @@ def _jacobian(
 
 
 def _gauss_newton(
-    params: FloatArray, layout: _Layout, px: _Pixels, extent: FloatArray
+    params: FloatArray,
+    layout: _Layout,
+    px: _Pixels,
+    extent: FloatArray,
+    free: npt.NDArray[np.bool_] | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray, Float32Array, Float32Array]:
     """Damped Gauss-Newton (Levenberg-Marquardt) over all edges at once, each edge stopping
     once its line moves less than ``_TOLERANCE_PX`` over its band, whatever the others do:
     an edge's fit does not depend on the edges it is batched with. Converged edges leave the
-    arrays. Returns the parameters (E, 7), cost (E,), normal matrices (E, 7, 7), and the
-    final residuals and z of the padded pixels (blocks, ``_BLOCK``)."""
+    arrays. ``free`` (E, 8), where given, says which parameters move; the others keep their
+    start. Returns the parameters (E, 8), cost (E,), normal matrices (E, 8, 8) of all the
+    parameters, and the final residuals and z of the padded pixels (blocks, ``_BLOCK``)."""
     n_edges = len(params)
     owner, blocks, first_block = layout.owner, layout.blocks, layout.first_block
     state = _evaluate(params, owner, first_block, px)
@@ -623,6 +647,7 @@ def _gauss_newton(
             block_rows = block_rows[keep_blocks]
             active = active[keep]
             params, lam, extent, done = params[keep], lam[keep], extent[keep], done[keep]
+            free = None if free is None else free[keep]
             px, state, J = px.take(keep_blocks), state.take(keep_blocks, keep), J[keep_blocks]
             owner = np.repeat(np.arange(len(active)), blocks[active])
             first_block = np.concatenate([[0], np.cumsum(blocks[active])[:-1]])
@@ -634,9 +659,14 @@ def _gauss_newton(
         ).reshape(-1, _N, _N)
         # A side without an outer step has no C: a unit curvature keeps its system regular.
         JtJ[:, _C, _C] += JtJ[:, _C, _C] == 0.0
-        JtJ_all[active] = JtJ
+        # An edge's normal matrix is the one of the iteration it converged in, whether or not
+        # it is still in the arrays after it (so batching does not change it).
+        JtJ_all[active[~done]] = JtJ[~done]
         Jtr = np.add.reduceat(Jtr_blocks.reshape(len(owner), _N).astype(np.float64), first_block, 0)
         damped = JtJ + (lam[:, None] * JtJ[:, diagonal, diagonal] + _JITTER)[:, :, None] * eye
+        if free is not None:  # a fixed parameter's row and column: the identity, no pull
+            damped = np.where(free[:, :, None] & free[:, None, :], damped, eye)
+            Jtr = np.where(free, Jtr, 0.0)
         try:
             step = np.linalg.solve(damped, Jtr[:, :, None])[:, :, 0]
         except np.linalg.LinAlgError:
@@ -687,29 +717,116 @@ def _start(
     return A, B, enough
 
 
+def _inverse(matrices: FloatArray) -> FloatArray:
+    """Inverses of a stack of matrices, each on its own: numpy's inverts all or raises, and
+    the pseudo-inverse for all would make an edge's result depend on the edges batched
+    with it; a singular matrix (a degenerate edge's, refused anyway) gets its pseudo-
+    inverse alone."""
+    out: FloatArray
+    try:
+        out = np.asarray(np.linalg.inv(matrices), dtype=np.float64)
+    except np.linalg.LinAlgError:
+        out = np.empty_like(matrices)
+        for i, matrix in enumerate(matrices):
+            try:
+                out[i] = np.linalg.inv(matrix)
+            except np.linalg.LinAlgError:
+                out[i] = np.linalg.pinv(matrix)
+    return out
+
+
+def _pooled_levels(
+    params: FloatArray,
+    JtJ: FloatArray,
+    cost: FloatArray,
+    counts: npt.NDArray[np.intp],
+    ok: npt.NDArray[np.bool_],
+    p: FloatArray,
+    q: FloatArray,
+) -> tuple[FloatArray, FloatArray, npt.NDArray[np.bool_]]:
+    """One black level and one step for a whole tag, each a plane over the image (a light
+    gradient), from its sides' own fits (E = 4 T edges, a tag's four in a row, each from
+    ``p`` to ``q`` in ideal pixels): the planes that fit the sides' levels best under each
+    side's covariance of them. Returns each side's levels (E, 4) on the planes, a square
+    root (E, 4, 6) of their covariance, shared by the tag's sides (side e's levels and side
+    f's covary as ``root_e @ root_f.T``), and which edges have them (their tag has three
+    sides or more fitted)."""
+    n_edges = len(params)
+    variance = cost / np.maximum(counts - _N, 1)
+    rows = np.arange(n_edges)
+    with np.errstate(all="ignore"):
+        cov = _inverse(JtJ)[np.ix_(rows, _LEVELS, _LEVELS)] * variance[:, None, None]
+    usable = ok & np.isfinite(cov).all(axis=(1, 2))
+    weight = np.zeros_like(cov)
+    if usable.any():
+        weight[usable] = _inverse(cov[usable])
+    # Side e's levels from the planes theta = (a0, ax, ay, b0, bx, by) about the tag centre:
+    # A0 = a0 + a . mid, A1 = a . half (tau runs -1 to 1 from p to q), and B the same way.
+    centre = np.repeat(((p + q) / 2).reshape(-1, 4, 2).mean(axis=1), 4, axis=0)
+    mid, half = (p + q) / 2 - centre, (q - p) / 2
+    H = np.zeros((n_edges, 4, 6))
+    for level, column in ((0, 0), (2, 3)):
+        H[:, level, column] = 1.0
+        H[:, level, column + 1 : column + 3] = mid
+        H[:, level + 1, column + 1 : column + 3] = half
+    Ht_W = H.transpose(0, 2, 1) @ weight
+    information = (Ht_W @ H).reshape(-1, 4, 6, 6).sum(axis=1)
+    pull = (Ht_W @ params[:, _LEVELS, None]).reshape(-1, 4, 6).sum(axis=1)
+    tags = usable.reshape(-1, 4).sum(axis=1) >= 3
+    theta = np.zeros((len(tags), 6))
+    root = np.zeros((len(tags), 6, 6))
+    if tags.any():
+        with np.errstate(all="ignore"):
+            # Eigenvalues of the information: a tag whose sides leave a plane undetermined
+            # has one at 0 (not pooled).
+            w, V = np.linalg.eigh(information[tags])
+            good = (w > 1e-9 * np.abs(w).max(axis=1, keepdims=True)).all(axis=1)
+            good &= np.isfinite(w).all(axis=1)
+            w = np.where(w > 0, w, 1.0)
+        theta_cov = (V / w[:, None, :]) @ V.transpose(0, 2, 1)
+        picked = np.flatnonzero(tags)
+        theta[picked] = (theta_cov @ pull[tags, :, None])[:, :, 0]
+        root[picked] = V / np.sqrt(w)[:, None, :]
+        tags[picked[~good]] = False
+    pooled = np.repeat(tags, 4)
+    levels = (H @ np.repeat(theta, 4, axis=0)[:, :, None])[:, :, 0]
+    return levels, H @ np.repeat(root, 4, axis=0), pooled
+
+
 def _line_covariance(
     JtJ: FloatArray,
     cost: FloatArray,
     counts: npt.NDArray[np.intp],
     normal: FloatArray,
     origin: FloatArray,
-) -> FloatArray:
+    levels_root: FloatArray | None = None,
+    pooled: npt.NDArray[np.bool_] | None = None,
+) -> tuple[FloatArray, FloatArray]:
     """Covariance (E, 2, 2) of each line's (angle, rho) from the normal equations and the
     pixel residual variance; rho moved back from the band's mean point to the origin:
-    d rho = d rho' + (dn/dalpha . origin) d alpha."""
+    d rho = d rho' + (dn/dalpha . origin) d alpha. Where ``pooled``, the edge's levels were
+    held at its tag's (``levels_root``, :func:`_pooled_levels`): the covariance is the line's
+    given the levels, and the second result (E, 2, 6) is what the levels' shared uncertainty
+    moves the line by (line e and line f of one tag covary by ``shared_e @ shared_f.T`` on
+    top; 0 for the other edges)."""
     variance = cost / np.maximum(counts - _N, 1)
+    shared = np.zeros((len(cost), 2, 6))
     with np.errstate(all="ignore"):
-        try:
-            inverse = np.linalg.inv(JtJ)[:, :2, :2]
-        except np.linalg.LinAlgError:  # a degenerate edge; its fit is refused anyway
-            inverse = np.linalg.pinv(JtJ)[:, :2, :2]
-        inverse *= variance[:, None, None]
+        inverse = _inverse(JtJ)[:, :2, :2] * variance[:, None, None]
+        if levels_root is not None and pooled is not None and pooled.any():
+            J = JtJ[pooled]
+            rows = np.arange(len(J))
+            given = _inverse(J[np.ix_(rows, _OWN, _OWN)])
+            # The line given the levels L moves by -given @ J_own,levels @ dL.
+            coupling = -(given @ J[np.ix_(rows, _OWN, _LEVELS)])[:, :2]
+            inverse[pooled] = given[:, :2, :2] * variance[pooled, None, None]
+            shared[pooled] = coupling @ levels_root[pooled]
     lever = (np.stack([-normal[:, 1], normal[:, 0]], -1) * origin).sum(-1)
     move = np.zeros((len(cost), 2, 2))
     move[:, 0, 0] = move[:, 1, 1] = 1.0
     move[:, 1, 0] = lever
     result: FloatArray = move @ inverse @ move.transpose(0, 2, 1)
-    return result
+    return result, move @ shared
 
 
 #: The largest neighbour correlation of residuals a covariance is scaled for, per direction
@@ -752,6 +869,7 @@ def _fit_edges(
     rho: FloatArray,
     scale: FloatArray,
     steps: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None,
+    sides: tuple[FloatArray, FloatArray] | None = None,
 ) -> _Fit:
     """Batched fit of ``A(tau) + B(tau) Phi((n.x - rho) / s)`` to the pixels of E edges, with
     the neighbouring cells' steps where ``steps`` (per pixel ``bits, depth, outer, reach``,
@@ -800,26 +918,55 @@ def _fit_edges(
         zero,
     ]
     params, cost, JtJ, residual, z = _gauss_newton(np.stack(start, -1), layout, px, extent)
-    n = np.stack([np.cos(params[:, _ALPHA]), np.sin(params[:, _ALPHA])], -1)
     # The pixels that measured something: a clipped one mostly did not (its model past the
     # clip, no residual), so the residual variance is over the others.
     measured = layout.counts
     if band.clipped is not None:
         measured = measured - np.bincount(band.edge[band.clipped != 0], minlength=n_edges)
+    pooled = levels_root = None
+    if sides is not None and POOL_LEVELS:
+        first_ok = enough & np.isfinite(params).all(1) & np.isfinite(JtJ).all(axis=(1, 2))
+        levels, levels_root, pooled = _pooled_levels(params, JtJ, cost, measured, first_ok, *sides)
+        if pooled.any():
+            # Again, each side with its tag's levels held, from where it ended; the other
+            # edges keep their first fit (held, then put back, so that an edge's result does
+            # not depend on whether a tag batched with it is pooled).
+            start_again = params.copy()
+            start_again[np.ix_(pooled, _LEVELS)] = levels[pooled]
+            free = np.zeros_like(params, dtype=bool)
+            free[pooled] = True
+            free[np.ix_(pooled, _LEVELS)] = False
+            again = _gauss_newton(start_again, layout, px, extent, free)
+            blocks = pooled[layout.owner]
+            params = np.where(pooled[:, None], again[0], params)
+            cost = np.where(pooled, again[1], cost)
+            JtJ = np.where(pooled[:, None, None], again[2], JtJ)
+            residual = np.where(blocks[:, None], again[3], residual)
+            z = np.where(blocks[:, None], again[4], z)
+    n = np.stack([np.cos(params[:, _ALPHA]), np.sin(params[:, _ALPHA])], -1)
     rms = np.sqrt(cost / np.maximum(measured, 1))
     blur = params[:, _S] / scale
     contrast = np.abs(params[:, _B0])
     ok = enough & np.isfinite(params).all(1)
     ok &= (blur > _BLUR_RANGE[0]) & (blur < _BLUR_RANGE[1])
     ok &= (contrast > _MIN_CONTRAST) & (rms < _MAX_RMS_SHARE * contrast)
-    line_cov = _line_covariance(JtJ, cost, measured, n, origin)
+    line_cov, line_shared = _line_covariance(JtJ, cost, measured, n, origin, levels_root, pooled)
     flat = np.abs(z.reshape(-1)[layout.dest]) > _FLAT_Z
     final = residual.reshape(-1)[layout.dest].astype(np.float64)
     factor = _correlation_inflation(final, band.edge, band.neighbours, n_edges, flat)
     line_cov *= factor[:, None, None]
+    if sides is not None:  # the levels' share, by their tag's sides' mean factor
+        tag_factor = np.repeat(factor.reshape(-1, 4).mean(axis=1), 4)
+        line_shared *= np.sqrt(tag_factor)[:, None, None]
     ok &= np.isfinite(line_cov).all(axis=(1, 2))
     return _Fit(
-        n, params[:, _RHO] + (n * origin).sum(-1), params[:, _S], params[:, _B0], ok, line_cov
+        n,
+        params[:, _RHO] + (n * origin).sum(-1),
+        params[:, _S],
+        params[:, _B0],
+        ok,
+        line_cov,
+        line_shared,
     )
 
 
@@ -1038,7 +1185,7 @@ def _fit_tags(
         _neighbour_lines(normal, rho),
     )
     steps = _known_steps(band, ideal, normal, printed, across, _BLUR_START_PX * scale)
-    fit = _fit_edges(band, normal, rho, scale, steps)
+    fit = _fit_edges(band, normal, rho, scale, steps, (p, q))
     blur = (fit.blur / scale).reshape(-1, 4)  # image pixels
     contrast = fit.contrast.reshape(-1, 4)
     n_fit = fit.normal.reshape(-1, 4, 2)
@@ -1046,7 +1193,12 @@ def _fit_tags(
     # Near-parallel sides meet nowhere; judged here, before a lens map hides the NaN.
     finite = np.isfinite(refined).all(axis=(1, 2))
     ideal_corners = np.nan_to_num(refined)
-    corner_cov = _corner_covariance(n_fit, ideal_corners, fit.line_cov.reshape(-1, 4, 2, 2))
+    corner_cov = _corner_covariance(
+        n_fit,
+        ideal_corners,
+        fit.line_cov.reshape(-1, 4, 2, 2),
+        fit.line_shared.reshape(-1, 4, 2, 6),
+    )
     if use_camera is not None:
         refined = use_camera.distort_points(ideal_corners)
         J = corners_jacobian(use_camera.distort_points, ideal_corners)  # (T, 8, 8)
@@ -1267,11 +1419,16 @@ def _apply(H: FloatArray, points: FloatArray) -> FloatArray:
 
 
 def _corner_covariance(
-    normals: FloatArray, corners: FloatArray, line_cov: FloatArray
+    normals: FloatArray,
+    corners: FloatArray,
+    line_cov: FloatArray,
+    line_shared: FloatArray | None = None,
 ) -> FloatArray:
     """Covariance (T, 8, 8) of the corners (x0, y0, ..., x3, y3) from each side's (angle, rho)
-    covariance (T, 4, 2, 2), sides independent. Corner i is where side i-1 meets side i:
-    n_k . c = rho_k, so n_k . dc = d rho_k - (dn_k/dalpha . c) d alpha_k."""
+    covariance (T, 4, 2, 2), sides independent, plus, with ``line_shared`` (T, 4, 2, k), what
+    their shared levels move them by together (:func:`_line_covariance`). Corner i is where
+    side i-1 meets side i: n_k . c = rho_k, so n_k . dc = d rho_k - (dn_k/dalpha . c) d
+    alpha_k."""
     T = len(normals)
     prev = np.roll(normals, 1, axis=1)  # side i-1 of corner i, (T, 4, 2)
     det = prev[..., 0] * normals[..., 1] - prev[..., 1] * normals[..., 0]
@@ -1292,6 +1449,9 @@ def _corner_covariance(
     by_side = G.transpose(0, 2, 1, 4, 3).reshape(T, 4, 8, 2)  # (T, side, corner coord, param)
     per_side = by_side @ line_cov @ by_side.transpose(0, 1, 3, 2)  # (T, 4, 8, 8)
     result: FloatArray = per_side.sum(axis=1)
+    if line_shared is not None:
+        together = (by_side @ line_shared).sum(axis=1)  # (T, 8, k)
+        result += together @ together.transpose(0, 2, 1)
     return result
 
 

@@ -699,9 +699,10 @@ def test_a_steep_tags_acute_corners_no_longer_bend_its_sides(
     """Seen 65-75 degrees off its normal, a tag's corners in the image are acute, and the
     neighbouring side's blurred step reaches along a side further than the band's margin
     from the corner. The band now also keeps that margin from the neighbouring sides' lines;
-    without it (the lines moved out of reach) the corners are several times further off.
-    Noise 0.5 and the blur before the pixels integrate, so that what is left is the fit's
-    own error."""
+    without it (the lines moved out of reach) the corners are further off. Noise 0.5 and
+    the blur before the pixels integrate, so that what is left is the fit's own error.
+    Since the sides share their tag's levels (``POOL_LEVELS``) the step bends them much
+    less (0.0020 px RMS out of reach, 0.0086 with each side's own levels)."""
     import posekit.refine
     from data_synth.render import render_scene
 
@@ -727,7 +728,85 @@ def test_a_steep_tags_acute_corners_no_longer_bend_its_sides(
         "_neighbour_lines",
         lambda p, q: lines(p, q) + np.array([0.0, 0.0, 1e9]),  # every pixel far from them
     )
-    assert kept_clear < 0.6 * rms(), kept_clear  # 0.0024 against 0.0086 px measured
+    assert kept_clear < 0.85 * rms(), kept_clear  # 0.0015 against 0.0020 px measured
+
+
+def test_a_tags_sides_share_its_levels(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A side's own black level and step trade off against its line where its band is narrow;
+    a tag's four sides share one of each (a plane over the image, for a light gradient), and
+    on the `small` renders (JPEG 80, noise, an illumination ramp) its corners are a third
+    closer to the truth than with each side's own (0.049 against 0.071 px measured)."""
+    import posekit.refine
+    from data_synth.evaluate import detector_for, match_detections
+    from data_synth.presets import make_scenes
+    from data_synth.render import render_scene
+
+    scenes = [(render_scene(spec), spec) for spec in make_scenes("small", 20, seed=0)]
+
+    def corner_median() -> float:
+        errors: list[float] = []
+        for (image, truths), spec in scenes:
+            camera = spec.camera.to_camera(spec.width, spec.height)
+            for m in match_detections(detector_for(truths, camera).detect(image), truths)[0]:
+                if m.detection is not None and m.truth.visible_fraction >= 1.0:
+                    errors.extend(m.corner_errors)
+        assert len(errors) >= 200
+        return float(np.median(errors))
+
+    pooled = corner_median()
+    monkeypatch.setattr(posekit.refine, "POOL_LEVELS", False)
+    assert pooled < 0.85 * corner_median(), pooled
+
+
+def test_the_corner_covariance_moves_the_sides_together_with_their_shared_levels(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The tag's shared levels' error moves all four sides together: in and out (the tag's
+    size, so its range), which independent sides would call four times less likely than it
+    is. Over 40 noise seeds of one tag per cell size (3, 4 and 6 px), the variance of the
+    corners' mean outward shift against the covariance's prediction: 0.49, 0.67 and 1.05
+    measured (40 seeds each: about 20 % sampling error), 1.30, 1.33 and 2.27 with the sides'
+    covariance taken independent."""
+    import posekit.refine
+    from data_synth.render import render_scene
+    from posekit.pose import corner_covariance_ideal
+
+    views = []
+    for cell_px in (3.0, 4.0, 6.0):
+        tag = tag_spec(
+            tag_id=3, size=0.06, distance=900.0 * 0.06 / 8 / cell_px, tilt_deg=(20.0, 10.0)
+        )
+        for seed in range(40):
+            spec = SceneSpec(1280, 720, CAMERA, (tag,), seed=seed, blur_sigma=0.8, noise_sigma=4.0)
+            views.append((cell_px, spec, *render_scene(spec)))
+
+    def variance_ratios() -> list[float]:
+        ratios = []
+        for size in (3.0, 4.0, 6.0):
+            shifts, predicted = [], []
+            for cell_px, spec, image, (truth,) in views:
+                if cell_px != size:
+                    continue
+                (found,) = posekit.detect(image, camera=spec.camera_model(), tag_size=0.06)
+                assert found.refined
+                t = truth.corners
+                outward = ((t - t.mean(0)) / np.linalg.norm(t - t.mean(0), axis=1)[:, None]) / 4
+                w = outward.reshape(8)
+                shifts.append(float(w @ (found.corners - t).reshape(8)))
+                predicted.append(float(w @ corner_covariance_ideal(found, spec.camera_model()) @ w))
+            ratios.append(float(np.var(shifts) / np.mean(predicted)))
+        return ratios
+
+    together = variance_ratios()
+    assert all(0.35 < r < 1.5 for r in together), together
+    covariance = posekit.refine._corner_covariance
+    monkeypatch.setattr(
+        posekit.refine,
+        "_corner_covariance",
+        lambda normals, corners, line_cov, line_shared=None: covariance(normals, corners, line_cov),
+    )
+    apart = variance_ratios()
+    assert np.mean(apart) > 1.2 * np.mean(together), (together, apart)
 
 
 @pytest.mark.parametrize("with_cells", [False, True])

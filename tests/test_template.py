@@ -74,12 +74,33 @@ def test_template_corners_beat_the_library_at_decimation_1_on_small_tags(preset:
     assert ratio <= 0.8, f"{preset}: {ratio:.3f} of the library's decimation-1 corner error"
 
 
-def test_the_template_fit_halves_the_edge_fits_error_on_small_tags() -> None:
+@pytest.mark.parametrize("preset", ["small", "far"])
+def test_default_corners_beat_the_library_at_decimation_1_on_small_tags(preset: str) -> None:
+    """Issue 12, item 3, with the default edge fit: on the tags both find, at most 0.8x the
+    library's decimation-1 corner error (its half-pixel offset removed). On these 12
+    scenes: 0.61x on ``small`` and 0.54x on ``far`` with the sides sharing their tag's levels,
+    0.90x and 0.70x with each side's own (``posekit.refine.POOL_LEVELS``)."""
+    library = apriltag.apriltag("tag36h11", decimate=1.0)
+
+    def bare(gray: np.ndarray) -> list[posekit.Detection]:
+        return [from_library(det, "tag36h11") for det in library.detect(gray)]
+
+    ours = _errors_by_tag(preset, 12, 0, _detector(preset, 12, 0).detect)
+    theirs = _errors_by_tag(preset, 12, 0, bare)
+    common = ours.keys() & theirs.keys()
+    assert len(common) >= 25
+    ratio = _median_on(ours, common) / _median_on(theirs, common)
+    assert ratio <= 0.8, f"{preset}: {ratio:.3f} of the library's decimation-1 error"
+
+
+def test_the_template_fit_beats_the_edge_fit_on_small_tags() -> None:
+    """0.028 against 0.046 px (median, measured); against 0.063 px before the edge fit's
+    sides shared their tag's levels."""
     edges = _errors_by_tag("small", 12, 0, _detector("small", 12, 0).detect)
     whole = _errors_by_tag("small", 12, 0, _detector("small", 12, 0, refine="template").detect)
     common = edges.keys() & whole.keys()
     assert len(common) >= 25
-    assert _median_on(whole, common) <= 0.6 * _median_on(edges, common)
+    assert _median_on(whole, common) <= 0.7 * _median_on(edges, common)
 
 
 def test_a_sheared_tags_correlated_blur_is_modelled(monkeypatch: pytest.MonkeyPatch) -> None:
