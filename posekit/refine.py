@@ -880,7 +880,9 @@ def _fit_edges(
     parameters, sums and the solve are float64. The levels vary linearly along the edge
     (``A = A0 + A1 tau``, ``B = B0 + B1 tau``): a lighting gradient would otherwise tilt the
     fitted line. ``normal`` points out of the tag; ``scale`` (E,) is ideal pixels per image
-    pixel across each edge, for the limits that are set in image pixels.
+    pixel across each edge, for the limits that are set in image pixels. With ``sides``
+    (each edge's ends ``p``, ``q``; the edges four a tag, in a row), the tag's sides are
+    fitted again with its pooled levels held (``POOL_LEVELS``, :func:`_pooled_levels`).
     """
     n_edges = len(rho)
     layout = _Layout.of(band.edge, n_edges)

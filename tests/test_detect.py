@@ -731,21 +731,28 @@ def test_a_steep_tags_acute_corners_no_longer_bend_its_sides(
     assert kept_clear < 0.85 * rms(), kept_clear  # 0.0015 against 0.0020 px measured
 
 
-def test_a_tags_sides_share_its_levels(monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.fixture(scope="module")
+def small_renders() -> list[tuple[tuple[np.ndarray, list[TagTruth]], SceneSpec]]:
+    """The `small` preset's 20 scenes (seed 0), rendered, with their specs."""
+    from data_synth.presets import make_scenes
+    from data_synth.render import render_scene
+
+    return [(render_scene(spec), spec) for spec in make_scenes("small", 20, seed=0)]
+
+
+def test_a_tags_sides_share_its_levels(
+    monkeypatch: pytest.MonkeyPatch, small_renders: list
+) -> None:
     """A side's own black level and step trade off against its line where its band is narrow;
     a tag's four sides share one of each (a plane over the image, for a light gradient), and
     on the `small` renders (JPEG 80, noise, an illumination ramp) its corners are a third
     closer to the truth than with each side's own (0.049 against 0.071 px measured)."""
     import posekit.refine
     from data_synth.evaluate import detector_for, match_detections
-    from data_synth.presets import make_scenes
-    from data_synth.render import render_scene
-
-    scenes = [(render_scene(spec), spec) for spec in make_scenes("small", 20, seed=0)]
 
     def corner_median() -> float:
         errors: list[float] = []
-        for (image, truths), spec in scenes:
+        for (image, truths), spec in small_renders:
             camera = spec.camera.to_camera(spec.width, spec.height)
             for m in match_detections(detector_for(truths, camera).detect(image), truths)[0]:
                 if m.detection is not None and m.truth.visible_fraction >= 1.0:
@@ -831,18 +838,17 @@ def test_a_quad_with_its_corners_on_a_line_is_refused_not_an_error(with_cells: b
 
 
 def test_edge_fit_covariance_counts_jpegs_correlated_residuals(
-    monkeypatch: pytest.MonkeyPatch,
+    monkeypatch: pytest.MonkeyPatch, small_renders: list
 ) -> None:
     """On the ``small`` renders (JPEG 80) neighbouring residuals correlate, so the edge fit's
     independent-pixel covariance is too small: on these 20 scenes the corners' chi-square per
-    degree of freedom against the truth is 2.14 without the scaling, and 1.41 scaled by the
-    correlation on each side's flat part."""
+    degree of freedom against the truth is 1.81 without the scaling, and 1.19 scaled by the
+    correlation on each side's flat part (2.14 and 1.41 before the sides shared their tag's
+    levels)."""
     from data_synth.evaluate import corner_chi2, detector_for, match_detections
-    from data_synth.presets import make_scenes
-    from data_synth.render import render_scene
     from posekit import refine
 
-    scenes = [(render_scene(spec), spec) for spec in make_scenes("small", 20, seed=0)]
+    scenes = small_renders
 
     def chi2_mean() -> float:
         values = []
@@ -857,4 +863,5 @@ def test_edge_fit_covariance_counts_jpegs_correlated_residuals(
 
     scaled = chi2_mean()
     monkeypatch.setattr(refine, "MAX_CORRELATION", 0.0)
-    assert scaled < 1.8 < chi2_mean()
+    unscaled = chi2_mean()
+    assert scaled < 1.4 and unscaled > 1.3 * scaled, (scaled, unscaled)

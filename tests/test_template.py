@@ -57,40 +57,25 @@ def _median_on(errors: dict[tuple[int, int], list[float]], keys: set[tuple[int, 
     return float(np.median([e for k in keys for e in errors[k]]))
 
 
+@pytest.mark.parametrize("refine", ["edges", "template"])
 @pytest.mark.parametrize("preset", ["small", "far"])
-def test_template_corners_beat_the_library_at_decimation_1_on_small_tags(preset: str) -> None:
+def test_corners_beat_the_library_at_decimation_1_on_small_tags(preset: str, refine: str) -> None:
     """Issue 12, item 3: on the tags both find, at most 0.8x the library's decimation-1 corner
-    error (its half-pixel offset removed). The edge fit alone gives 0.86x on ``small``."""
+    error (its half-pixel offset removed), with the default edge fit and with the template
+    fit. The edge fit on these 12 scenes: 0.61x on ``small`` and 0.54x on ``far`` with the
+    sides sharing their tag's levels, 0.90x and 0.70x with each side's own
+    (``posekit.refine.POOL_LEVELS``)."""
     library = apriltag.apriltag("tag36h11", decimate=1.0)
 
     def bare(gray: np.ndarray) -> list[posekit.Detection]:
         return [from_library(det, "tag36h11") for det in library.detect(gray)]
 
-    ours = _errors_by_tag(preset, 12, 0, _detector(preset, 12, 0, refine="template").detect)
+    ours = _errors_by_tag(preset, 12, 0, _detector(preset, 12, 0, refine=refine).detect)
     theirs = _errors_by_tag(preset, 12, 0, bare)
     common = ours.keys() & theirs.keys()
     assert len(common) >= 25
     ratio = _median_on(ours, common) / _median_on(theirs, common)
-    assert ratio <= 0.8, f"{preset}: {ratio:.3f} of the library's decimation-1 corner error"
-
-
-@pytest.mark.parametrize("preset", ["small", "far"])
-def test_default_corners_beat_the_library_at_decimation_1_on_small_tags(preset: str) -> None:
-    """Issue 12, item 3, with the default edge fit: on the tags both find, at most 0.8x the
-    library's decimation-1 corner error (its half-pixel offset removed). On these 12
-    scenes: 0.61x on ``small`` and 0.54x on ``far`` with the sides sharing their tag's levels,
-    0.90x and 0.70x with each side's own (``posekit.refine.POOL_LEVELS``)."""
-    library = apriltag.apriltag("tag36h11", decimate=1.0)
-
-    def bare(gray: np.ndarray) -> list[posekit.Detection]:
-        return [from_library(det, "tag36h11") for det in library.detect(gray)]
-
-    ours = _errors_by_tag(preset, 12, 0, _detector(preset, 12, 0).detect)
-    theirs = _errors_by_tag(preset, 12, 0, bare)
-    common = ours.keys() & theirs.keys()
-    assert len(common) >= 25
-    ratio = _median_on(ours, common) / _median_on(theirs, common)
-    assert ratio <= 0.8, f"{preset}: {ratio:.3f} of the library's decimation-1 error"
+    assert ratio <= 0.8, f"{preset}, {refine}: {ratio:.3f} of the library's decimation-1 error"
 
 
 def test_the_template_fit_beats_the_edge_fit_on_small_tags() -> None:
