@@ -816,6 +816,21 @@ def test_the_corner_covariance_moves_the_sides_together_with_their_shared_levels
     assert np.mean(apart) > 1.2 * np.mean(together), (together, apart)
 
 
+def test_a_singular_matrix_leaves_the_other_edges_inverses_as_they_are_alone() -> None:
+    """numpy inverts a stack of matrices or raises for all; the edge fit's covariances and
+    pooled levels invert per matrix then, so that a degenerate edge batched with others
+    changes none of theirs (``Detector.detect_many`` gives what ``detect`` gives)."""
+    from posekit.refine import _inverse
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(3, 8, 8))
+    healthy = a @ a.transpose(0, 2, 1) + np.eye(8)
+    stack = np.concatenate([healthy[:2], np.zeros((1, 8, 8)), healthy[2:]])
+    out = _inverse(stack)
+    np.testing.assert_array_equal(out[[0, 1, 3]], np.linalg.inv(healthy))
+    np.testing.assert_array_equal(out[2], np.zeros((8, 8)))
+
+
 @pytest.mark.parametrize("with_cells", [False, True])
 def test_a_quad_with_its_corners_on_a_line_is_refused_not_an_error(with_cells: bool) -> None:
     """The edge fit places a tag's cells through its homography, which a quad with its
