@@ -719,9 +719,9 @@ def _start(
 
 def _inverse(matrices: FloatArray) -> FloatArray:
     """Inverses of a stack of matrices, each on its own: numpy's inverts all or raises, and
-    the pseudo-inverse for all would make an edge's result depend on the edges batched
-    with it; a singular matrix (a degenerate edge's, refused anyway) gets its pseudo-
-    inverse alone."""
+    the pseudo-inverse for all would make an edge's or a tag's result depend on those
+    batched with it; a singular matrix (a degenerate edge's or quad's, refused anyway) gets
+    its pseudo-inverse alone. Here, in ``_known_steps`` and in ``posekit.template``."""
     out: FloatArray
     try:
         out = np.asarray(np.linalg.inv(matrices), dtype=np.float64)
@@ -1305,11 +1305,7 @@ def _known_steps(
     # along the side is kept: below that the homography's place (from the detector's
     # corners) moved `far` tags' errors both ways; above it every measure improved.
     mine = known[tag]  # only the modelled tags' pixels use their cells
-    try:
-        to_tag = np.linalg.inv(H)
-    except np.linalg.LinAlgError:  # a degenerate quad, refused later
-        to_tag = np.linalg.pinv(H)
-    h = to_tag[tag[mine]]
+    h = _inverse(H)[tag[mine]]  # a degenerate quad's pseudo-inverse; it is refused later
     x, y = band.coords[mine, 0], band.coords[mine, 1]
     w = h[:, 2, 0] * x + h[:, 2, 1] * y + h[:, 2, 2]
     with np.errstate(divide="ignore", invalid="ignore"):  # a degenerate quad's, refused later

@@ -49,7 +49,13 @@ import numpy.typing as npt
 
 from posekit.camera import Camera, corners_jacobian
 from posekit.errors import InvalidInputError
-from posekit.refine import _CLIPPED_AT, MAX_CORRELATION, _gauss_cdf, square_homographies
+from posekit.refine import (
+    _CLIPPED_AT,
+    MAX_CORRELATION,
+    _gauss_cdf,
+    _inverse,
+    square_homographies,
+)
 from posekit.validation import FloatArray
 
 __all__ = [
@@ -680,10 +686,7 @@ def fit_templates(
         for k in range(K)
     ]
     with np.errstate(all="ignore"):
-        try:
-            inverse = np.linalg.inv(JtJ)
-        except np.linalg.LinAlgError:
-            inverse = np.linalg.pinv(JtJ)
+        inverse = _inverse(JtJ)
     covariance = inverse[:, :8, :8] * variance[:, None, None]
     fitted = params[:, :8].reshape(K, 4, 2)
     if use_camera is not None:
