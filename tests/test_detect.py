@@ -778,22 +778,22 @@ def test_the_corner_covariance_moves_the_sides_together_with_their_shared_levels
     from data_synth.render import render_scene
     from posekit.pose import corner_covariance_ideal
 
-    views = []
+    views: dict[float, list] = {}  # cell size -> (spec, image, truths) per noise seed
     for cell_px in (3.0, 4.0, 6.0):
         tag = tag_spec(
             tag_id=3, size=0.06, distance=900.0 * 0.06 / 8 / cell_px, tilt_deg=(20.0, 10.0)
         )
-        for seed in range(40):
-            spec = SceneSpec(1280, 720, CAMERA, (tag,), seed=seed, blur_sigma=0.8, noise_sigma=4.0)
-            views.append((cell_px, spec, *render_scene(spec)))
+        specs = [
+            SceneSpec(1280, 720, CAMERA, (tag,), seed=seed, blur_sigma=0.8, noise_sigma=4.0)
+            for seed in range(40)
+        ]
+        views[cell_px] = [(spec, *render_scene(spec)) for spec in specs]
 
     def variance_ratios() -> list[float]:
         ratios = []
-        for size in (3.0, 4.0, 6.0):
+        for seeds in views.values():
             shifts, predicted = [], []
-            for cell_px, spec, image, (truth,) in views:
-                if cell_px != size:
-                    continue
+            for spec, image, (truth,) in seeds:
                 (found,) = posekit.detect(image, camera=spec.camera_model(), tag_size=0.06)
                 assert found.refined
                 t = truth.corners
