@@ -282,7 +282,7 @@ def bench_ghosts(images: Sequence[GrayImage], what: str) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--presets", default="standard,small,far,crowded,tag16h5")
+    parser.add_argument("--presets", default="standard,small,far,photo,crowded,tag16h5")
     parser.add_argument("--scenes", type=int, default=40)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--passes", type=int, default=3)

@@ -38,6 +38,10 @@ class Preset:
     black: tuple[float, float] = (20.0, 20.0)
     white: tuple[float, float] = (235.0, 235.0)
     occlusion: bool = False
+    #: Unsharp-mask amount (``SceneSpec.sharpen``), and whether the blur is the lens's
+    #: (``SceneSpec.blur_first``).
+    sharpen: tuple[float, float] = (0.0, 0.0)
+    blur_first: bool = False
     min_separation_px: float = 8.0
     extra: dict[str, float] = field(default_factory=dict)
 
@@ -128,6 +132,24 @@ PRESETS: dict[str, Preset] = {
             white=(165.0, 185.0),
             lighting_gradient=(0.3, 0.5),
             jpeg_quality=(80, 80),
+        ),
+        Preset(
+            "photo",
+            "small tags as the shared real photos show them: sides 13-40 px, a sharp lens, "
+            "the camera's sharpening (halos of 4-17 % of the step), JPEG quality 75-90, an "
+            "illumination ramp",
+            tags=(3, 8),
+            tag_size=0.06,
+            distance=(1.35, 4.2),
+            tilt_deg=(0.0, 60.0),
+            blur_sigma=(0.4, 0.7),
+            noise_sigma=(2.0, 4.0),
+            black=(20.0, 50.0),
+            white=(190.0, 235.0),
+            lighting_gradient=(0.0, 0.3),
+            jpeg_quality=(75, 90),
+            sharpen=(0.5, 2.0),
+            blur_first=True,
         ),
         Preset(
             "negatives",
@@ -264,6 +286,9 @@ def make_scene(preset: Preset | str, seed: int) -> SceneSpec:
         black=_uniform(rng, p.black),
         white=_uniform(rng, p.white),
         occluders=occluders,
+        # Drawn last: the scenes of presets without it are as they were.
+        sharpen=_uniform(rng, p.sharpen),
+        blur_first=p.blur_first,
     )
 
 

@@ -342,6 +342,9 @@ def render_scene(spec: SceneSpec) -> tuple[npt.NDArray[np.uint8], list[TagTruth]
         )
     if spec.noise_sigma > 0:
         image = image + rng.standard_normal(image.shape) * spec.noise_sigma
+    if spec.sharpen > 0:
+        soft = cv2.GaussianBlur(image, (0, 0), spec.sharpen_sigma, borderType=cv2.BORDER_REFLECT)
+        image = image + spec.sharpen * (image - soft)
     out = np.clip(np.round(image), 0, 255).astype(np.uint8)
     if spec.jpeg_quality is not None:
         ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(spec.jpeg_quality)])

@@ -107,6 +107,13 @@ class SceneSpec:
     #: default blurs the rendered pixels, which moves an edge along a pixel row by up to
     #: 0.03 px with its sub-pixel phase (``data_synth.render``, "Blur").
     blur_first: bool = False
+    #: Unsharp masking, as a camera's image processor sharpens before it compresses: the
+    #: image plus ``sharpen`` times its difference from itself blurred by ``sharpen_sigma``
+    #: pixels, after the noise (which it sharpens too). A step overshoots on both sides, by
+    #: about 0.085 ``sharpen`` of its height at sigma 1 (blur 0.4-0.6): the halos of real
+    #: photos (``test_sharpening_puts_halos_on_both_sides_of_a_step``).
+    sharpen: float = 0.0
+    sharpen_sigma: float = 1.0
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), sort_keys=True)

@@ -138,6 +138,46 @@ def test_small_preset_looks_like_the_photos_posekit_loses_tags_on() -> None:
         assert spec.jpeg_quality == 80 and spec.lighting_gradient >= 0.3
 
 
+def test_sharpening_puts_halos_on_both_sides_of_a_step() -> None:
+    """``SceneSpec.sharpen``: across a fronto tag's outer edge (flat 128 background, white
+    quiet zone, black border) the unsharp mask overshoots the white and undershoots the black,
+    each by about 0.085 ``sharpen`` of the step, and leaves the plateaus where they were."""
+    tag = tag_spec(distance=1.0, tilt_deg=(0.0, 0.0), spin_deg=0.0)
+    rows = {}
+    for amount in (0.0, 1.5):
+        spec = SceneSpec(
+            640, 480, CameraSpec(900.0, 900.0, 319.5, 239.5), (tag,), seed=1,
+            background="flat", blur_sigma=0.5, sharpen=amount, blur_first=True,
+            black=60.0, white=180.0,
+        )  # fmt: skip
+        image, truths = render_scene(spec)
+        left = int(np.floor(truths[0].corners[:, 0].min()))
+        rows[amount] = image[240, left - 25 : left + 8].astype(float)
+    plain, sharp = rows[0.0], rows[1.5]
+    assert plain.max() == 180.0 and plain.min() == 60.0  # no halo without it
+    overshoot, undershoot = (sharp.max() - 180.0) / 120.0, (60.0 - sharp.min()) / 120.0
+    assert 0.1 < overshoot < 0.16 and 0.1 < undershoot < 0.16
+    assert sharp[0] == 128.0 and sharp[-1] == 60.0  # the plateaus
+
+
+def test_photo_preset_looks_like_the_shared_real_photos() -> None:
+    """Mean sides 13-40 px (5th to 95th percentile), as the aprilrobotics and duckietown
+    photos' tags; a sharp lens blur (0.4-0.7 px, before the pixels integrate), the camera's
+    sharpening, JPEG quality 75-90."""
+    specs = [make_scene("photo", i) for i in range(12)]
+    truths = [t for spec in specs for t in render_scene(spec)[1]]
+    sides = [
+        np.linalg.norm(t.corners - np.roll(t.corners, 1, axis=0), axis=1).mean() for t in truths
+    ]
+    low, high = np.percentile(sides, [5, 95])
+    assert 11.0 < low < 16.0 and 34.0 < high < 45.0
+    for spec in specs:
+        assert spec.blur_first and 0.4 <= spec.blur_sigma <= 0.7
+        assert 0.5 <= spec.sharpen <= 2.0
+        assert spec.jpeg_quality is not None and 75 <= spec.jpeg_quality <= 90
+    assert make_scene("standard", 0).sharpen == 0.0 and not make_scene("standard", 0).blur_first
+
+
 def test_synth_then_eval_report_matches_the_library(tmp_path: Path) -> None:
     data, report = tmp_path / "data", tmp_path / "report"
     made = posekit_cli(
