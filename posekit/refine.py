@@ -510,6 +510,15 @@ _DAMPING_FLOOR = 1e-9
 _DAMPING_FACTOR = 10.0
 #: Added to the damped diagonal, so that an edge with a flat direction still solves.
 _JITTER = 1e-9
+#: A step at most shrinks the edge width s to this share of itself: a sharp edge (s about
+#: 0.2-0.3 px, as sharpened photos give) started at ``_BLUR_START_PX`` otherwise overshoots
+#: below ``_MIN_STEP_BLUR`` and its first steps are all rejected. It only shapes the path.
+_S_SHRINK = 0.5
+#: The outer step C's damping is scaled by at least this much per pixel of the edge. Where the
+#: band barely reaches the quiet zone's outer edge, C's curvature is about 0 (``Phi(v)`` tiny
+#: on every pixel) and Marquardt's damping, scaled by it, never restrains C's step: every
+#: trial was rejected while C alone moved by 1e5 grey levels. It too only shapes the path.
+_C_DAMPING = 0.01
 #: Smallest edge width (ideal pixels) a step may reach; the model divides by it.
 _MIN_STEP_BLUR = 0.05
 #: A fitted side counts when its step is at least this many grey levels and the residual RMS
@@ -663,7 +672,9 @@ def _gauss_newton(
         # it is still in the arrays after it (so batching does not change it).
         JtJ_all[active[~done]] = JtJ[~done]
         Jtr = np.add.reduceat(Jtr_blocks.reshape(len(owner), _N).astype(np.float64), first_block, 0)
-        damped = JtJ + (lam[:, None] * JtJ[:, diagonal, diagonal] + _JITTER)[:, :, None] * eye
+        scaled = JtJ[:, diagonal, diagonal].copy()
+        scaled[:, _C] = np.maximum(scaled[:, _C], _C_DAMPING * layout.counts[active])
+        damped = JtJ + (lam[:, None] * scaled + _JITTER)[:, :, None] * eye
         if free is not None:  # a fixed parameter's row and column: the identity, no pull
             damped = np.where(free[:, :, None] & free[:, None, :], damped, eye)
             Jtr = np.where(free, Jtr, 0.0)
@@ -673,6 +684,7 @@ def _gauss_newton(
             break
         step[done] = 0.0
         trial = params + step
+        trial[:, _S] = np.maximum(trial[:, _S], _S_SHRINK * params[:, _S])
         tried = _evaluate(trial, owner, first_block, px)
         better = (tried.cost < state.cost) & (trial[:, _S] > _MIN_STEP_BLUR)
         better &= np.isfinite(tried.cost)

@@ -765,6 +765,32 @@ def test_a_tags_sides_share_its_levels(
     assert pooled < 0.85 * corner_median(), pooled
 
 
+def test_the_edge_fit_converges_on_sharpened_photos(monkeypatch: pytest.MonkeyPatch) -> None:
+    """On the `photo` renders (sharp lens, sharpening halos, JPEG) the fit's 6 iterations
+    leave a tag's corners where 60 would: within 0.001 px for all but 1 of 46 refined tags.
+    Before the edge width's step was bounded and C's damping floored, 26 of 44 were not (up to
+    0.2 px off): their first steps were rejected (``_S_SHRINK``, ``_C_DAMPING``)."""
+    import posekit.refine
+    from data_synth.dataset import dataset_specs
+    from data_synth.evaluate import detector_for
+    from data_synth.render import render_scene
+
+    changes = []
+    for spec in dataset_specs("photo", 20, 11):
+        image, truths = render_scene(spec)
+        detector = detector_for(truths, spec.camera_model())
+        corners = {}
+        for iterations in (6, 60):
+            monkeypatch.setattr(posekit.refine, "_ITERATIONS", iterations)
+            corners[iterations] = {d.id: d.corners for d in detector.detect(image) if d.refined}
+        changes += [
+            float(np.abs(corners[6][i] - corners[60][i]).max())
+            for i in corners[6].keys() & corners[60].keys()
+        ]
+    assert len(changes) >= 40
+    assert np.mean(np.array(changes) > 1e-3) < 0.1, sorted(changes)[-5:]
+
+
 def test_the_corner_covariance_moves_the_sides_together_with_their_shared_levels(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
