@@ -64,6 +64,13 @@ def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
         "see the README's 'Speed and recall'",
     )
     parser.add_argument(
+        "--aruco-corners",
+        choices=("subpix", "apriltag", "contour", "none"),
+        help="with --backend aruco, OpenCV's corner refinement (default subpix). apriltag "
+        "(OpenCV's AprilTag quad fit) halves the board-fit error on the OpenCV ChArUco photos "
+        "at 5x the detection time; see docs/conventions.md",
+    )
+    parser.add_argument(
         "--max-hamming",
         type=int,
         metavar="BITS",
@@ -201,6 +208,10 @@ def detector_config(args: argparse.Namespace) -> DetectorConfig:
         if args.backend != "apriltag":
             raise UsageError("--decimate applies to the apriltag backend only.")
         options["decimate"] = args.decimate
+    if args.aruco_corners is not None:
+        if args.backend != "aruco":
+            raise UsageError("--aruco-corners applies to the aruco backend only.")
+        options["corner_refinement"] = args.aruco_corners
     for flag, key in (("--max-hamming", "max_hamming"), ("--min-margin", "min_margin")):
         value = getattr(args, key)
         if value is not None:

@@ -511,7 +511,12 @@ def test_output_mistakes_are_one_line_and_leave_nothing_behind(
     assert under.returncode == 2 and "Traceback" not in under.stderr
     assert len(under.stderr.strip().splitlines()) == 1 and "sub/o.jsonl" in under.stderr
     out = tmp_path / "poses.jsonl"
-    for extra in (("--every", "0"), ("--workers", "0"), ("--family", "nope")):
+    for extra in (
+        ("--every", "0"),
+        ("--workers", "0"),
+        ("--family", "nope"),
+        ("--aruco-corners", "apriltag"),  # the apriltag backend's
+    ):
         bad = run("detect", dataset / "images", *camera, "--out", out, *extra)
         assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
         assert not out.exists(), extra

@@ -58,6 +58,33 @@ def test_apriltag_library_corners_sit_half_a_pixel_off_opencv_convention(one_tag
     assert np.abs(det.corners - truth.corners).max() < 0.1
 
 
+@pytest.mark.parametrize("how", ["argument", "parameters"])
+def test_opencvs_apriltag_corner_refinement_is_moved_to_opencvs_convention(
+    how: str, one_tag: tuple
+) -> None:
+    """With ``CORNER_REFINE_APRILTAG`` OpenCV's candidates come from its port of the AprilTag
+    quad detector, in AprilTag's pixel convention: OpenCV reports them about 0.46 px off in x
+    and y, and the aruco backend moves them back as the apriltag backend does, however the
+    method was chosen. They were left 0.46 px off."""
+    from posekit.backends.aruco import ArucoBackend
+
+    _, image, truth, _ = one_tag
+    options: dict = (
+        {"corner_refinement": "apriltag"}
+        if how == "argument"
+        else {"parameters": {"cornerRefinementMethod": cv2.aruco.CORNER_REFINE_APRILTAG}}
+    )
+    (det,) = ArucoBackend(**options).detect(image)
+    offset = (det.corners - truth.corners).mean(axis=0)
+    np.testing.assert_allclose(offset, [0.0, 0.0], atol=0.08)
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_APRILTAG
+    raw, _ids, _ = cv2.aruco.ArucoDetector(dictionary, params).detectMarkers(image)
+    reported = np.roll(raw[0].reshape(4, 2), -2, axis=0)  # OpenCV's corners, upright order
+    assert 0.35 < (reported - truth.corners).mean() < 0.55
+
+
 def test_opencv_image_of_an_apriltag_is_the_upright_tag_turned_180_degrees(one_tag: tuple) -> None:
     """OpenCV's corner 0 is the AprilTag-upright bottom-right corner, and a
     frame built on OpenCV's own order is the true frame turned 180 degrees about the normal."""

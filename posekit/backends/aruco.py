@@ -1,9 +1,12 @@
 """OpenCV's ``cv2.aruco.ArucoDetector``: every predefined ArUco and AprilTag dictionary.
 
-Conventions converted here, once (``docs/conventions.md``): OpenCV's corners are already in
+Conventions converted here, once (``docs/conventions.md``): OpenCV's corners are in
 OpenCV's pixel convention and in the order top-left, top-right, bottom-right, bottom-left of
-the marker as OpenCV draws it. OpenCV draws its AprilTag dictionaries turned 180 degrees
-from the AprilTag project's upright images, so for those families the corners are rolled by
+the marker as OpenCV draws it, except with ``CORNER_REFINE_APRILTAG``: then its candidates
+come from its port of the AprilTag quad detector, whose corners keep AprilTag's pixel
+convention (centres at +0.5), and posekit subtracts ``APRILTAG_PIXEL_OFFSET`` as for the
+apriltag backend. OpenCV draws its AprilTag dictionaries turned 180 degrees from the AprilTag
+project's upright images, so for those families the corners are rolled by
 ``Family.opencv_turns`` quarter turns to start at the AprilTag-upright top-left.
 """
 
@@ -16,6 +19,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from posekit.backends.apriltag import APRILTAG_PIXEL_OFFSET
 from posekit.detection import Detection, quad_center
 from posekit.errors import InvalidInputError
 from posekit.families import Family, get_family, opencv_dictionary
@@ -61,6 +65,13 @@ class ArucoBackend:
                     f"Expected a cv2.aruco.DetectorParameters attribute, got {key!r}."
                 )
             setattr(params, key, value)
+        # Measured on the `aruco` renders: 0.46 px in x and in y with it (0.48 at blur 1.5),
+        # as the AprilTag library's 0.50; the rest is the port's own.
+        self._offset = (
+            APRILTAG_PIXEL_OFFSET
+            if params.cornerRefinementMethod == cv2.aruco.CORNER_REFINE_APRILTAG
+            else 0.0
+        )
         self._detectors: list[tuple[str, int, Any]] = []
         for name, family in resolved.items():
             dictionary = opencv_dictionary(family)
@@ -80,7 +91,8 @@ class ArucoBackend:
             if ids is None:
                 continue
             for quad, marker_id in zip(corners_list, ids.reshape(-1), strict=True):
-                corners = np.roll(np.asarray(quad, dtype=np.float64).reshape(4, 2), -turns, axis=0)
+                quad_px = np.asarray(quad, dtype=np.float64).reshape(4, 2) - self._offset
+                corners = np.roll(quad_px, -turns, axis=0)
                 results.append(
                     Detection(
                         family=name,
