@@ -6,6 +6,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -23,6 +24,8 @@ from posekit.validation import FloatArray
 __all__ = [
     "Match",
     "Summary",
+    "board_residuals",
+    "charuco_marker_points",
     "corner_chi2",
     "default_backend",
     "detector_for",
@@ -201,6 +204,66 @@ def sequence_jitter(matches: Sequence[Match]) -> dict[str, float]:
         "jitter_position_mm": float(np.median(position)) if position else float("nan"),
         "jitter_rotation_deg": float(np.median(rotation)) if rotation else float("nan"),
     }
+
+
+def charuco_marker_points(
+    squares: tuple[int, int], square: float, marker: float, dictionary: str
+) -> dict[int, FloatArray]:
+    """Each marker's four corners on a ChArUco board (metres, z 0), in OpenCV's corner
+    order (as posekit's aruco backend reports them), from OpenCV's own board layout.
+
+    Parameters
+    ----------
+    squares : (int, int)
+        Squares across and down, as ``cv2.aruco.CharucoBoard`` takes them.
+    square, marker : float
+        Side of a chessboard square and of a marker, metres.
+    dictionary : str
+        An OpenCV predefined dictionary, e.g. ``"DICT_6X6_250"``.
+
+    Returns
+    -------
+    dict of int to ndarray, shape (4, 3)
+    """
+    predefined = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary))
+    board = cv2.aruco.CharucoBoard(squares, square, marker, predefined)
+    return {
+        int(i): np.asarray(points, dtype=np.float64).reshape(4, 3)
+        for i, points in zip(
+            np.asarray(board.getIds()).reshape(-1), board.getObjPoints(), strict=True
+        )
+    }
+
+
+def board_residuals(
+    corners: dict[int, FloatArray], board: dict[int, FloatArray], camera: Camera
+) -> FloatArray:
+    """How far each detected marker corner lies from its board point under the board pose
+    that fits them all (``cv2.solvePnP``, then ``solvePnPRefineLM``, through ``camera``
+    with its distortion): the corners' error against a real board's geometry, over a floor
+    that the print, the calibration and the board's flatness set for every detector alike.
+
+    Parameters
+    ----------
+    corners : dict of int to ndarray, shape (4, 2)
+        Detected corners per marker id (image pixels, OpenCV's convention and order).
+    board : dict of int to ndarray, shape (4, 3)
+        The markers' corners on the board (:func:`charuco_marker_points`).
+    camera : Camera
+
+    Returns
+    -------
+    ndarray, shape (4 N,)
+        Pixels, for the N markers in both, by increasing id.
+    """
+    ids = sorted(set(corners) & set(board))
+    world = np.concatenate([board[i] for i in ids])
+    image = np.concatenate([np.asarray(corners[i], dtype=np.float64) for i in ids])
+    dist = np.asarray(camera.dist, dtype=np.float64)
+    _ok, rvec, tvec = cv2.solvePnP(world, image, camera.K, dist, flags=cv2.SOLVEPNP_ITERATIVE)
+    rvec, tvec = cv2.solvePnPRefineLM(world, image, camera.K, dist, rvec, tvec)
+    projected = cv2.projectPoints(world, rvec, tvec, camera.K, dist)[0].reshape(-1, 2)
+    return np.asarray(np.linalg.norm(projected - image, axis=1))
 
 
 def corner_chi2(match: Match, camera: Camera) -> float:

@@ -122,8 +122,10 @@ POOL_LEVELS = True
 #: Largest corner move accepted from a fit (pixels). The detectors are better than this, but
 #: at the rim of a fisheye image (straight lines in a curved image) only just.
 MAX_SHIFT_PX = 2.0
-#: Fitted edge width s must lie in this range (pixels) for a side to count as fitted.
-_BLUR_RANGE = (0.1, 3.0)
+#: Fitted edge width s must lie in this range (pixels) for a side to count as fitted. A
+#: camera's sharpening makes edges narrower than the pixels' own 0.29 px: on the OpenCV ChArUco
+#: photos they fit 0.06-0.17 px wide (tests/test_realdata.py); no render fits under 0.1.
+_BLUR_RANGE = (0.05, 3.0)
 _MIN_PIXELS = 12
 #: Columns (or rows) sampled along one side at most; longer sides are strided.
 _MAX_STEPS = 100

@@ -91,6 +91,45 @@ def test_opencv_gold_corners(realdata: Path, image: str) -> None:
         assert np.abs(default[int(key)].corners - np.array(corners)).max() < 2.5, key
 
 
+CHARUCO_PHOTOS = (
+    "choriginal.jpg",
+    "chocclusion_original.jpg",
+    "img_00.jpg",
+    "img_02.jpg",
+    "img_03.jpg",
+)
+
+
+def test_refined_corners_fit_a_real_charuco_board_better_than_the_backends(
+    realdata: Path,
+) -> None:
+    """The five ChArUco photos the tutorial camera was calibrated from (13-17 DICT_6X6_250
+    markers each, cells about 2.6 px): every marker's corners against the board's geometry
+    under the board pose that fits them (``board_residuals``; bench/board.py prints all
+    rows). The edge fit's corners are closer than OpenCV's sub-pixel ones on every photo (RMS
+    0.48-0.72 against 0.76-0.95 px, medians about half). These sharpened photos' edges fit
+    0.06-0.17 px wide, and the fit refused every side narrower than 0.1 px: 3 of 81 markers
+    were refined, and the corners were the backend's."""
+    from data_synth.evaluate import board_residuals, charuco_marker_points
+
+    folder = realdata / "opencv-contrib-aruco"
+    camera = posekit.Camera.from_file(folder / "tutorial_camera_charuco.yml")
+    board = charuco_marker_points((5, 7), 0.04, 0.02, "DICT_6X6_250")
+    refined = 0
+    for name in CHARUCO_PHOTOS:
+        rms = {}
+        for refine in ("edges", "none"):
+            dets = posekit.detect(
+                folder / name, families=("DICT_6X6_250",), backend="aruco", camera=camera,
+                refine=refine,
+            )  # fmt: skip
+            refined += sum(d.refined for d in dets)
+            e = board_residuals({d.id: d.corners for d in dets}, board, camera)
+            rms[refine] = float(np.sqrt((e**2).mean()))
+        assert rms["edges"] < 0.9 * rms["none"], (name, rms)
+    assert refined >= 50
+
+
 def test_duckietown_rotation_series_follows_the_yaw(realdata: Path) -> None:
     """Rectified robot photos of one 0.065 m tag yawed by the angle in the file name: the tag's
     rotation relative to the 0-degree photo follows that angle (about 5 degrees apart at most,
