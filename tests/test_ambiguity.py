@@ -139,8 +139,10 @@ def test_detect_with_a_layout_writes_the_resolved_poses(tmp_path: Path) -> None:
 
 @pytest.mark.realdata
 def test_choriginal_markers_take_the_boards_solution(realdata: Path) -> None:
-    """OpenCV's ChArUco photo: markers 4, 15 and 16 alone are 83, 37 and 31 deg from the
-    board's orientation; resolved by the board, every marker is within 10 deg of it."""
+    """OpenCV's ChArUco photo: marker 4 alone is 83 deg from the board's orientation;
+    resolved by the board, every marker is within 10 deg of it. Markers 15 and 16 were 37
+    and 31 deg off alone too, until the edge fit refined these sharpened markers' sides (the
+    backend's corners still put them there); now they are within 10 deg alone."""
     folder = realdata / "opencv-contrib-aruco"
     camera = posekit.Camera.from_file(folder / "tutorial_camera_charuco.yml")
     layout = posekit.Layout.from_board(
@@ -162,7 +164,7 @@ def test_choriginal_markers_take_the_boards_solution(realdata: Path) -> None:
         )
 
     before = {d.id: off(d) for d in detections}
-    assert min(before[4], before[15], before[16]) > 25.0
+    assert before[4] > 25.0 and max(before[15], before[16]) < 10.0
     assert len(resolved) == 17 and max(off(d) for d in resolved) < 10.0
 
 
