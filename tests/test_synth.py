@@ -15,7 +15,7 @@ import posekit
 from data_synth.dataset import dataset_specs, read_truth, write_dataset
 from data_synth.evaluate import evaluate_scenes
 from data_synth.presets import PRESETS, make_scene
-from data_synth.render import render_scene
+from data_synth.render import TagTruth, render_scene
 from data_synth.spec import CameraSpec, SceneSpec, TagSpec
 from posekit.errors import PosekitError
 from tests.conftest import tag_spec
@@ -120,15 +120,22 @@ def test_presets_span_what_they_promise() -> None:
     assert any(t.visible_fraction < 1.0 for t in tags("occluded"))
 
 
-def test_small_preset_looks_like_the_photos_posekit_loses_tags_on() -> None:
-    """Mean sides about 15-60 px (5th to 95th percentile), tilt up to 70 deg, about half the
-    contrast of `standard`, a lighting ramp and JPEG quality 80."""
-    specs = [make_scene("small", i) for i in range(12)]
+def _preset_sides(preset: str) -> tuple[list[SceneSpec], list[TagTruth], float, float]:
+    """12 scenes of a preset, their tags, and the 5th and 95th percentiles of the tags' mean
+    side (px)."""
+    specs = [make_scene(preset, i) for i in range(12)]
     truths = [t for spec in specs for t in render_scene(spec)[1]]
     sides = [
         np.linalg.norm(t.corners - np.roll(t.corners, 1, axis=0), axis=1).mean() for t in truths
     ]
     low, high = np.percentile(sides, [5, 95])
+    return specs, truths, float(low), float(high)
+
+
+def test_small_preset_looks_like_the_photos_posekit_loses_tags_on() -> None:
+    """Mean sides about 15-60 px (5th to 95th percentile), tilt up to 70 deg, about half the
+    contrast of `standard`, a lighting ramp and JPEG quality 80."""
+    specs, truths, low, high = _preset_sides("small")
     assert 12.0 < low < 18.0 and 45.0 < high < 62.0
     tilts = [np.degrees(np.arccos(t.R[:, 2] @ (-t.t / np.linalg.norm(t.t)))) for t in truths]
     assert max(tilts) > 50.0 and max(tilts) <= 70.0 + 1e-9
@@ -164,12 +171,7 @@ def test_photo_preset_looks_like_the_shared_real_photos() -> None:
     """Mean sides 13-40 px (5th to 95th percentile), as the aprilrobotics and duckietown
     photos' tags; a sharp lens blur (0.4-0.7 px, before the pixels integrate), the camera's
     sharpening, JPEG quality 75-90."""
-    specs = [make_scene("photo", i) for i in range(12)]
-    truths = [t for spec in specs for t in render_scene(spec)[1]]
-    sides = [
-        np.linalg.norm(t.corners - np.roll(t.corners, 1, axis=0), axis=1).mean() for t in truths
-    ]
-    low, high = np.percentile(sides, [5, 95])
+    specs, _truths, low, high = _preset_sides("photo")
     assert 11.0 < low < 16.0 and 34.0 < high < 45.0
     for spec in specs:
         assert spec.blur_first and 0.4 <= spec.blur_sigma <= 0.7
