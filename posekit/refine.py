@@ -119,6 +119,8 @@ PERSPECTIVE_CELLS = 0.3
 #: deg); the shared levels' error moves the four sides together, and the corner covariance
 #: says so (:func:`_corner_covariance`).
 POOL_LEVELS = True
+#: Whether the edge width follows the lens's stretch over each band (:func:`_stretch_model`).
+STRETCH_BLUR = True
 #: Largest corner move accepted from a fit (pixels). The detectors are better than this, but
 #: at the rim of a fisheye image (straight lines in a curved image) only just.
 MAX_SHIFT_PX = 2.0
@@ -407,6 +409,9 @@ class _Pixels(NamedTuple):
     near: _Neighbours | None
     #: +1 / -1 / 0 per pixel (``_Band.clipped``) as float32; None when no pixel is clipped.
     clipped: Float32Array | None = None
+    #: The edge width at each pixel over the side's ``s`` (the lens's stretch there over its
+    #: stretch at the side's middle, :func:`_stretch_model`); None without lens distortion.
+    widen: Float32Array | None = None
 
     def take(self, blocks: npt.NDArray[np.bool_]) -> _Pixels:
         near = None if self.near is None else _Neighbours(*(a[blocks] for a in self.near))
@@ -418,6 +423,7 @@ class _Pixels(NamedTuple):
             self.y[blocks],
             near,
             None if self.clipped is None else self.clipped[blocks],
+            None if self.widen is None else self.widen[blocks],
         )
 
 
@@ -548,6 +554,8 @@ def _evaluate(
     does not flatten the step and move the line."""
     pb = params[owner].astype(np.float32)
     s = np.maximum(pb[:, _S : _S + 1], _F(1e-3))
+    if px.widen is not None:
+        s = s * px.widen
     z = px.x * np.cos(pb[:, _ALPHA : _ALPHA + 1]) + px.y * np.sin(pb[:, _ALPHA : _ALPHA + 1])
     z -= pb[:, _RHO : _RHO + 1]
     z /= s
@@ -583,6 +591,8 @@ def _jacobian(
     pb = params[owner].astype(np.float32)
     alpha = pb[:, _ALPHA : _ALPHA + 1]
     per_s = px.mask / pb[:, _S : _S + 1]
+    if px.widen is not None:  # d z / d rho is -1 / (s widen); d z / d s stays -z / s
+        per_s = per_s / px.widen
     scale = (pb[:, _B0 : _B0 + 1] + pb[:, _B1 : _B1 + 1] * px.tau) * per_s
     g = _gauss_pdf(state.z, state.cdf)
     g *= scale
@@ -611,6 +621,8 @@ def _jacobian(
     np.negative(net, out=J[:, _RHO])
     np.multiply(px.tau, J[:, _B0], out=J[:, _B1])
     np.negative(J[:, _S], out=J[:, _S])
+    if px.widen is not None:
+        J[:, _S] *= px.widen
     if state.live is not None:
         # Clipped pixels whose model is past the clip do not move with the parameters; the
         # constant rows (A0, A1) are set again each time for that.
@@ -884,6 +896,7 @@ def _fit_edges(
     scale: FloatArray,
     steps: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None,
     sides: tuple[FloatArray, FloatArray] | None = None,
+    stretch: FloatArray | None = None,
 ) -> _Fit:
     """Batched fit of ``A(tau) + B(tau) Phi((n.x - rho) / s)`` to the pixels of E edges, with
     the neighbouring cells' steps where ``steps`` (per pixel ``bits, depth, outer, reach``,
@@ -897,6 +910,8 @@ def _fit_edges(
     pixel across each edge, for the limits that are set in image pixels. With ``sides``
     (each edge's ends ``p``, ``q``; the edges four a tag, in a row), the tag's sides are
     fitted again with its pooled levels held (``POOL_LEVELS``, :func:`_pooled_levels`).
+    With ``stretch`` (E, 2; :func:`_stretch_model`) the edge width follows the lens's stretch
+    over the band: ``s`` is the width at the side's middle.
     """
     n_edges = len(rho)
     layout = _Layout.of(band.edge, n_edges)
@@ -915,7 +930,12 @@ def _fit_edges(
         near = _Neighbours(bits, depth, outer, reach)
     mask, values, tau, x, y = layout.padded(band.values, band.tau, rel_x, rel_y)
     clipped = None if band.clipped is None else layout.padded(band.clipped.astype(np.float64))[1]
-    px = _Pixels(mask, values, tau, x, y, near, clipped)
+    widen = None
+    if stretch is not None:
+        per_pixel = 1.0 + stretch[band.edge, 0] * band.tau + stretch[band.edge, 1] * signed
+        widen = layout.padded(np.clip(per_pixel, 0.5, 2.0))[1]
+        widen[mask == 0.0] = 1.0
+    px = _Pixels(mask, values, tau, x, y, near, clipped, widen)
     # The band's reach from its mean point, for the stop test.
     extent = np.sqrt(
         np.maximum.reduceat((px.x * px.x + px.y * px.y).max(1), layout.first_block).astype(
@@ -984,6 +1004,46 @@ def _fit_edges(
         line_cov,
         line_shared,
     )
+
+
+def _stretch_model(quads: FloatArray, camera: Camera, normal: FloatArray) -> FloatArray:
+    """How the image's blur, seen in ideal pixels across each side, changes over the side's
+    band, relative to the side's middle: (4 T, 2), per unit of ``tau`` (-1 at the side's
+    first corner, 1 at its second) and per ideal pixel out of the tag (``normal``, (4 T, 2),
+    ideal, out of the tag).
+
+    The image's blur is the same everywhere in the image; in ideal pixels, where the fit
+    runs, an isotropic blur of sigma has sigma ``|J' n|`` across a line of normal ``n`` (J the
+    undistortion's Jacobian), wider where the lens stretches more. On a fisheye a large
+    tag's band widens outwards from the image centre, and a symmetric step fitted to that
+    lopsided one sat 0.007 px out of the tag (cells over 10 px, blur 0.8; 0.019 at blur 1.2).
+    """
+    after = np.roll(quads, -1, axis=1)
+    along = after - quads
+    across = np.stack([along[..., 1], -along[..., 0]], -1)
+    across /= np.maximum(np.linalg.norm(across, axis=-1, keepdims=True), 1e-12)
+    middle = 0.5 * (quads + after)
+    reach = _STRETCH_REACH_PX
+    places = np.stack(
+        [middle, quads, after, middle + reach * across, middle - reach * across]
+    ).reshape(5, -1, 2)  # (5, 4 T, 2)
+    step = 0.5 * np.eye(2)
+    probes = np.stack([places + step[0], places - step[0], places + step[1], places - step[1]])
+    ideal = camera.undistort_points(probes.reshape(-1, 2)).reshape(probes.shape)
+    jx, jy = ideal[0] - ideal[1], ideal[2] - ideal[3]  # (5, 4 T, 2): d ideal / d image
+    width = np.hypot((jx * normal).sum(-1), (jy * normal).sum(-1))  # (5, 4 T)
+    centres = 0.25 * ideal.sum(axis=0)
+    offset = ((centres[3] - centres[4]) * normal).sum(-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        along_rate = 0.5 * (width[2] - width[1]) / width[0]
+        across_rate = (width[3] - width[4]) / width[0] / offset
+    model = np.stack([along_rate, across_rate], -1)
+    return np.asarray(np.where(np.isfinite(model), model, 0.0))
+
+
+#: Image pixels either side of a side's middle where :func:`_stretch_model` measures the
+#: stretch's change across the band.
+_STRETCH_REACH_PX = 2.0
 
 
 def _scale_across(quads: FloatArray, camera: Camera | None) -> FloatArray:
@@ -1201,7 +1261,10 @@ def _fit_tags(
         _neighbour_lines(normal, rho),
     )
     steps = _known_steps(band, ideal, normal, printed, across, _BLUR_START_PX * scale)
-    fit = _fit_edges(band, normal, rho, scale, steps, (p, q))
+    stretch = None
+    if use_camera is not None and use_camera.has_distortion and STRETCH_BLUR:
+        stretch = _stretch_model(quads, use_camera, normal)
+    fit = _fit_edges(band, normal, rho, scale, steps, (p, q), stretch)
     blur = (fit.blur / scale).reshape(-1, 4)  # image pixels
     contrast = fit.contrast.reshape(-1, 4)
     n_fit = fit.normal.reshape(-1, 4, 2)

@@ -475,6 +475,47 @@ def test_straightening_undoes_a_line_fit_on_curved_sides() -> None:
     assert np.array_equal(straighten_corners(fitted, pinhole), fitted)
 
 
+def test_a_fisheye_tags_sides_follow_the_lenss_stretch_of_the_blur(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The image's blur, in the ideal pixels the fit runs in, is wider where the lens
+    stretches more: across a large fisheye tag's band it widens outwards from the image
+    centre. Fitted with one width per side, the large tags of 20 `fisheye` scenes at blur
+    1.2 (9 tags with cells over 10 px) sat 0.019 px out of the tag on average; with the
+    width following the stretch (``STRETCH_BLUR``), 0.003."""
+    import dataclasses
+
+    import posekit.refine
+    from data_synth.dataset import dataset_specs
+    from data_synth.evaluate import detector_for, match_detections
+    from data_synth.render import render_scene
+
+    scenes = []
+    for spec in dataset_specs("fisheye", 20, 0):
+        spec = dataclasses.replace(spec, blur_sigma=1.2)
+        scenes.append((spec, *render_scene(spec)))
+
+    def outward() -> tuple[float, int]:
+        shifts = []
+        for spec, image, truths in scenes:
+            detector = detector_for(truths, spec.camera_model())
+            for m in match_detections(detector.detect(image), truths)[0]:
+                corners = m.truth.corners
+                cell = np.linalg.norm(corners - np.roll(corners, 1, axis=0), axis=1).mean() / 8
+                if m.detection is None or not m.detection.refined or cell <= 10.0:
+                    continue
+                radial = corners - corners.mean(axis=0)
+                radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+                shifts.append(float(((m.detection.corners - corners) * radial).sum(1).mean()))
+        return float(np.mean(shifts)), len(shifts)
+
+    followed, n = outward()
+    monkeypatch.setattr(posekit.refine, "STRETCH_BLUR", False)
+    one_width, _ = outward()
+    assert n >= 6
+    assert abs(followed) < 0.5 * one_width and one_width > 0.01, (followed, one_width)
+
+
 @pytest.fixture(scope="module")
 def fisheye_room() -> tuple:
     """12 fisheye room views (fx 620): the camera, each view's truth, and its detections
