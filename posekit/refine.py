@@ -1006,6 +1006,11 @@ def _fit_edges(
     )
 
 
+#: Image pixels either side of a side's middle where :func:`_stretch_model` measures the
+#: stretch's change across the band.
+_STRETCH_REACH_PX = 2.0
+
+
 def _stretch_model(quads: FloatArray, camera: Camera, normal: FloatArray) -> FloatArray:
     """How the image's blur, seen in ideal pixels across each side, changes over the side's
     band, relative to the side's middle: (4 T, 2), per unit of ``tau`` (-1 at the side's
@@ -1039,11 +1044,6 @@ def _stretch_model(quads: FloatArray, camera: Camera, normal: FloatArray) -> Flo
         across_rate = (width[3] - width[4]) / width[0] / offset
     model = np.stack([along_rate, across_rate], -1)
     return np.asarray(np.where(np.isfinite(model), model, 0.0))
-
-
-#: Image pixels either side of a side's middle where :func:`_stretch_model` measures the
-#: stretch's change across the band.
-_STRETCH_REACH_PX = 2.0
 
 
 def _scale_across(quads: FloatArray, camera: Camera | None) -> FloatArray:
