@@ -204,19 +204,17 @@ def detector_config(args: argparse.Namespace) -> DetectorConfig:
             "pixels, centred, no distortion): poses are approximate"
         )
     options: dict[str, Any] = {}
-    if args.decimate is not None:
-        if args.backend != "apriltag":
-            raise UsageError("--decimate applies to the apriltag backend only.")
-        options["decimate"] = args.decimate
-    if args.aruco_corners is not None:
-        if args.backend != "aruco":
-            raise UsageError("--aruco-corners applies to the aruco backend only.")
-        options["corner_refinement"] = args.aruco_corners
-    for flag, key in (("--max-hamming", "max_hamming"), ("--min-margin", "min_margin")):
-        value = getattr(args, key)
+    # Backend options: (flag, its argparse name, the backend's option, that backend).
+    for flag, name, key, backend in (
+        ("--decimate", "decimate", "decimate", "apriltag"),
+        ("--max-hamming", "max_hamming", "max_hamming", "apriltag"),
+        ("--min-margin", "min_margin", "min_margin", "apriltag"),
+        ("--aruco-corners", "aruco_corners", "corner_refinement", "aruco"),
+    ):
+        value = getattr(args, name)
         if value is not None:
-            if args.backend != "apriltag":
-                raise UsageError(f"{flag} applies to the apriltag backend only.")
+            if args.backend != backend:
+                raise UsageError(f"{flag} applies to the {backend} backend only.")
             options[key] = value
     if args.keep_misread:
         options["refuse_misread"] = False

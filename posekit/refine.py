@@ -1023,11 +1023,7 @@ def _stretch_model(quads: FloatArray, camera: Camera, normal: FloatArray) -> Flo
     tag's band widens outwards from the image centre, and a symmetric step fitted to that
     lopsided one sat 0.007 px out of the tag (cells over 10 px, blur 0.8; 0.019 at blur 1.2).
     """
-    after = np.roll(quads, -1, axis=1)
-    along = after - quads
-    across = np.stack([along[..., 1], -along[..., 0]], -1)
-    across /= np.maximum(np.linalg.norm(across, axis=-1, keepdims=True), 1e-12)
-    middle = 0.5 * (quads + after)
+    after, across, middle = _side_frames(quads)
     reach = _STRETCH_REACH_PX
     places = np.stack(
         [middle, quads, after, middle + reach * across, middle - reach * across]
@@ -1046,16 +1042,22 @@ def _stretch_model(quads: FloatArray, camera: Camera, normal: FloatArray) -> Flo
     return np.asarray(np.where(np.isfinite(model), model, 0.0))
 
 
+def _side_frames(quads: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """For each side i of quads (T, 4, 2), from corner i to corner i + 1: that next corner,
+    the unit vector across the side (image pixels) and the side's middle, each (T, 4, 2)."""
+    after = np.roll(quads, -1, axis=1)
+    along = after - quads
+    across = np.stack([along[..., 1], -along[..., 0]], -1)
+    across /= np.maximum(np.linalg.norm(across, axis=-1, keepdims=True), 1e-12)
+    return after, across, 0.5 * (quads + after)
+
+
 def _scale_across(quads: FloatArray, camera: Camera | None) -> FloatArray:
     """Ideal (undistorted) pixels per image pixel across each side of each quad, (T, 4),
     measured over one image pixel at the side's midpoint."""
     if camera is None:
         return np.ones(quads.shape[:2])
-    after = np.roll(quads, -1, axis=1)
-    along = after - quads
-    across = np.stack([along[..., 1], -along[..., 0]], -1)
-    across /= np.maximum(np.linalg.norm(across, axis=-1, keepdims=True), 1e-12)
-    middle = 0.5 * (quads + after)
+    _after, across, middle = _side_frames(quads)
     ends = camera.undistort_points(np.stack([middle - 0.5 * across, middle + 0.5 * across]))
     return np.asarray(np.maximum(np.linalg.norm(ends[1] - ends[0], axis=-1), 1e-6))
 
