@@ -17,6 +17,7 @@ from posekit.detection import Backend, Detection
 from posekit.errors import InvalidInputError
 from posekit.families import Family, get_family, printed_cells
 from posekit.image import GrayImage, to_gray
+from posekit.jpeg import Quantisation
 from posekit.misread import finer_markers, unprinted
 from posekit.pose import estimate_pose
 from posekit.refine import refine_quads_many, straighten_corners
@@ -301,6 +302,10 @@ class Detector:
                 [[self._families[d.family].width_at_border for d in ds] for ds in batch],
                 self.camera,
                 cells=[[self._printed(d.family, d.id) for d in ds] for ds in batch],
+                quantisation=[
+                    Quantisation.from_image(f.gray) if ds else None
+                    for f, ds in zip(found, batch, strict=True)
+                ],
             )
             batch = [
                 [

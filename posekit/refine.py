@@ -47,10 +47,11 @@ from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
-from scipy.special import ndtr
+from scipy.special import ndtr, ndtri
 
 from posekit.camera import Camera, corners_jacobian
 from posekit.errors import InvalidInputError
+from posekit.jpeg import Quantisation, dct_matrix
 from posekit.validation import FloatArray
 
 __all__ = [
@@ -162,6 +163,8 @@ class _Band(NamedTuple):
     #: (P,) +1 where a pixel is at its image's brightest value, -1 at its darkest, else 0;
     #: None where no pixel is (:data:`_CLIPPED_AT`).
     clipped: npt.NDArray[np.int8] | None = None
+    #: (P, 2) each pixel's column and row in its image (its JPEG block, :func:`_jpeg_lines`).
+    at: npt.NDArray[np.intp] | None = None
 
 
 def _band(
@@ -236,6 +239,7 @@ def _band(
     else:
         inside = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
     flat = y * w + x  # the pixel's index in its image, where inside
+    column, row = x, y  # image pixels (x, y become ideal coordinates with a lens)
     along = q - p
     length = np.sqrt((along * along).sum(-1))
     ux, uy = (along / length[:, None]).T
@@ -286,7 +290,8 @@ def _band(
             clipped[part] -= values[part] <= limits[0]
     coords, tau = np.stack([x[keep], y[keep]], -1), 2.0 * tau[keep] - 1.0
     neighbours = _neighbour_pairs(keep, step_edge, stride, b_line)
-    return _Band(coords, values, edge, tau, neighbours, clipped if clipped.any() else None)
+    at = np.stack([column[keep], row[keep]], -1).astype(np.intp)
+    return _Band(coords, values, edge, tau, neighbours, clipped if clipped.any() else None, at)
 
 
 def _neighbour_pairs(
@@ -327,6 +332,8 @@ def _neighbour_pairs(
 #: The values an image of each integer type clips its light to (its darkest and brightest).
 #: A pixel there says only that the light was at least (at most) that: the fit clips its
 #: model there too (:func:`_evaluate`).
+_JPEG_DCT = dct_matrix()
+
 _CLIPPED_AT = {np.dtype(np.uint8): (0.0, 255.0), np.dtype(np.uint16): (0.0, 65535.0)}
 
 
@@ -504,6 +511,9 @@ class _Fit(NamedTuple):
     #: (E, 2, 6): the lines' share of their tag's pooled levels' uncertainty (see
     #: :func:`_line_covariance`), 0 where the levels are the edge's own.
     line_shared: FloatArray
+    #: (T, 8, 8): the JPEG rounding's covariance of each tag's lines (:func:`_jpeg_lines`),
+    #: None where no image in the fit was compressed.
+    line_jpeg: FloatArray | None = None
 
 
 #: Parameters of the edge model, in this order.
@@ -847,12 +857,18 @@ def _line_covariance(
             coupling = -(given @ J[np.ix_(rows, _OWN, _LEVELS)])[:, :2]
             inverse[pooled] = given[:, :2, :2] * variance[pooled, None, None]
             shared[pooled] = coupling @ levels_root[pooled]
-    lever = (np.stack([-normal[:, 1], normal[:, 0]], -1) * origin).sum(-1)
-    move = np.zeros((len(cost), 2, 2))
-    move[:, 0, 0] = move[:, 1, 1] = 1.0
-    move[:, 1, 0] = lever
+    move = _about_origin(normal, origin)
     result: FloatArray = move @ inverse @ move.transpose(0, 2, 1)
     return result, move @ shared
+
+
+def _about_origin(normal: FloatArray, origin: FloatArray) -> FloatArray:
+    """(E, 2, 2) what takes a line's (angle, rho about the band's mean point ``origin``) to
+    (angle, rho): d rho = d rho' + (dn/dalpha . origin) d alpha."""
+    move = np.zeros((len(normal), 2, 2))
+    move[:, 0, 0] = move[:, 1, 1] = 1.0
+    move[:, 1, 0] = (np.stack([-normal[:, 1], normal[:, 0]], -1) * origin).sum(-1)
+    return move
 
 
 #: The largest neighbour correlation of residuals a covariance is scaled for, per direction
@@ -889,6 +905,208 @@ def _correlation_inflation(
     return 1.0 + np.clip(2.0 * rho, 0.0, 2.0 * MAX_CORRELATION)
 
 
+class _Jpeg(NamedTuple):
+    """The JPEG compression of the images of a fit, for :func:`_jpeg_lines`."""
+
+    grays: Sequence[npt.NDArray[np.generic]]
+    image: npt.NDArray[np.intp]  # (T,) each tag's image
+    #: (n_images, 8, 8) each image's quantisation steps (``posekit.jpeg.Quantisation.table``);
+    #: 0 for an image that was not compressed.
+    steps: FloatArray
+    #: (T,) whether each tag's blocks are its plain quad (cells of ``JPEG_MODEL_CELL_PX`` or
+    #: more): its rounding error is predicted and taken off its lines.
+    plain: npt.NDArray[np.bool_]
+    camera: Camera | None = None
+
+
+#: Tags with cells of at least this many image pixels have the JPEG rounding of their sides
+#: predicted from the fitted quad and taken off (:func:`_jpeg_lines`): the blocks their sides'
+#: bands touch then hold the black border and the white quiet zone and nothing else.
+JPEG_MODEL_CELL_PX = 8.0
+#: Terms of the rounding error's Fourier series (:func:`_rounding_moments`).
+_ROUNDING_TERMS = 24
+
+
+def _jpeg_lines(
+    params: FloatArray,
+    layout: _Layout,
+    px: _Pixels,
+    band: _Band,
+    origin: FloatArray,
+    jpeg: _Jpeg,
+    free: npt.NDArray[np.bool_],
+    move: FloatArray,
+    noise: FloatArray,
+) -> tuple[FloatArray, FloatArray]:
+    """What JPEG's rounding did to each tag's four lines (E = 4 T edges, a tag's four in a
+    row): the shift (T, 8) it is expected to have moved them by, (angle, rho) a side in turn,
+    0 for a tag not ``jpeg.plain``, and the covariance (T, 8, 8) of what it moved them by
+    besides.
+
+    A pixel error ``e`` moves an edge's parameters by ``(J'J)^-1 J' e`` (the fit's linear
+    response at its end, over the parameters that were ``free``; ``move`` (E, 2, 2) takes
+    (angle, rho about the band's mean point ``origin``) to (angle, rho)). So a line moves by
+    ``sum_p g_p e_p`` and, a block at a time, by ``sum_uv G_uv eps_uv``: ``G`` the DCT of the
+    weights ``g`` over the block, ``eps`` the rounding error of its coefficients.
+
+    - For a tag ``jpeg.plain``, the fitted tag (black inside its four lines, white out,
+      blurred by each side's width, at a side's levels; :func:`_quad_blocks`) is transformed
+      block by block, and each coefficient's rounding error has the mean and variance of
+      :func:`_rounding_moments` under the image noise ``noise`` (T,) grey levels: the mean is
+      the shift, taken off the line, the variance the covariance. Where the noise is small
+      against the step, the error is about determined by the step's phase in the block; along
+      a side whose blocks hold the same step at slowly moving phase it is much the same in
+      every block, so it moves the whole side, and a large tag's residuals, which average it
+      down along the side as if it were noise, do not show it.
+    - For the others (their cells, the background, in their blocks), the mean is taken as 0
+      and the variance is :func:`_rounding_variance`'s.
+    - Coefficients and blocks are independent given the tag. A block holds pixels of a tag's
+      neighbouring sides near their corner, so the four lines covary.
+
+    (docs/conventions.md, "JPEG")."""
+    n_tags = len(params) // 4
+    edge, at = band.edge, band.at
+    assert at is not None
+    state = _evaluate(params, layout.owner, layout.first_block, px)
+    J = np.zeros((len(layout.owner), _N, _BLOCK), np.float32)
+    J[:, _A0] = px.mask
+    J[:, _A1] = px.tau
+    _jacobian(params, layout.owner, px, state, J)
+    JtJ = np.add.reduceat(
+        np.matmul(J, J.transpose(0, 2, 1)).reshape(-1, _N * _N).astype(np.float64),
+        layout.first_block,
+        axis=0,
+    ).reshape(-1, _N, _N)
+    JtJ[:, _C, _C] += JtJ[:, _C, _C] == 0.0
+    both = free[:, :, None] & free[:, None, :]
+    with np.errstate(all="ignore"):
+        inverse = np.where(both, _inverse(np.where(both, JtJ, np.eye(_N))), 0.0)
+    response = move @ inverse[:, :2]  # (E, 2, 8)
+    weights = np.matmul(response[layout.owner].astype(np.float32), J)  # (blocks, 2, _BLOCK)
+    g = weights.transpose(0, 2, 1).reshape(-1, 2)[layout.dest].astype(np.float64)  # (P, 2)
+    # One row per (tag, block of its image) that its sides' pixels are in.
+    tag = edge // 4
+    key = (tag.astype(np.int64) << 40) | ((at[:, 1] // 8).astype(np.int64) << 20) | (at[:, 0] // 8)
+    keys, block = np.unique(key, return_inverse=True)
+    block_tag = (keys >> 40).astype(np.intp)
+    corner = np.stack([(keys >> 20) & 0xFFFFF, keys & 0xFFFFF], -1).astype(np.intp) * 8
+    within = (at[:, 1] % 8) * 8 + at[:, 0] % 8
+    place = (block * 64 + within) * 8 + (edge % 4) * 2
+    size = len(keys) * 64 * 8
+    W = np.bincount(place, g[:, 0], size) + np.bincount(place + 1, g[:, 1], size)
+    D = _JPEG_DCT
+    G = np.einsum("ua,kabc,vb->kuvc", D, W.reshape(-1, 8, 8, 8), D, optimize=True)
+    variance = np.empty((len(keys), 8, 8))
+    plain = jpeg.plain[block_tag]
+    block_image = jpeg.image[block_tag]
+    for i in np.unique(block_image[~plain]):
+        rows = np.flatnonzero((block_image == i) & ~plain)
+        variance[rows] = _rounding_variance(jpeg.grays[i], corner[rows], jpeg.steps[i])
+    shift = np.zeros((n_tags, 8))
+    modelled = np.flatnonzero(plain)
+    if len(modelled):
+        # Each block's side: the one most of its band pixels are of (for its levels).
+        count = np.zeros((len(keys), 4))
+        np.add.at(count, (block, edge % 4), 1.0)
+        k_tag = block_tag[modelled]
+        model = _quad_blocks(
+            params, origin, k_tag, count[modelled].argmax(1), corner[modelled], jpeg.camera
+        )
+        steps = jpeg.steps[jpeg.image[k_tag]]
+        coefficients = D @ (model - 128.0) @ D.T
+        expected, variance[modelled] = _rounding_moments(coefficients, steps, noise[k_tag])
+        np.add.at(shift, k_tag, np.einsum("kuvc,kuv->kc", G[modelled], expected))
+    per_block = np.einsum("kuvc,kuv,kuvd->kcd", G, variance, G, optimize=True)
+    covariance = np.zeros((n_tags, 8, 8))
+    np.add.at(covariance, block_tag, per_block)
+    return shift, covariance
+
+
+def _quad_blocks(
+    params: FloatArray,
+    origin: FloatArray,
+    tag: npt.NDArray[np.intp],
+    side: npt.NDArray[np.intp],
+    corner: npt.NDArray[np.intp],
+    camera: Camera | None,
+) -> FloatArray:
+    """(K, 8, 8) the fitted tag ``tag`` (K,) over the JPEG blocks with top-left pixels
+    (row, column) ``corner`` (K, 2): ``A + B (1 - prod_e Phi(-z_e))``, ``z_e`` each of its four
+    lines' signed distance out of the tag over its edge width, ``A`` and ``B`` the levels of
+    side ``side`` (K,) at its band's middle."""
+    rows = corner[:, 0, None, None] + np.arange(8)[None, :, None] + np.zeros((1, 1, 8))
+    columns = corner[:, 1, None, None] + np.zeros((1, 8, 1)) + np.arange(8)[None, None, :]
+    points = np.stack([columns, rows], -1).reshape(-1, 2)
+    if camera is not None:
+        points = camera.undistort_points(points)
+    x, y = points[:, 0].reshape(-1, 8, 8), points[:, 1].reshape(-1, 8, 8)
+    inside = np.ones_like(x)
+    for k in range(4):
+        e = tag * 4 + k
+        alpha, rho, s = (params[e, i][:, None, None] for i in (_ALPHA, _RHO, _S))
+        o_x, o_y = origin[e, 0][:, None, None], origin[e, 1][:, None, None]
+        z = ((x - o_x) * np.cos(alpha) + (y - o_y) * np.sin(alpha) - rho) / s
+        inside *= ndtr(-z)
+    own = params[tag * 4 + side]
+    out: FloatArray = own[:, _A0, None, None] + own[:, _B0, None, None] * (1.0 - inside)
+    return out
+
+
+def _rounding_moments(
+    coefficients: FloatArray, steps: FloatArray, noise: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """The mean and the variance of the rounding error ``Q round((c + n) / Q) - (c + n)`` of
+    coefficients ``c`` (K, 8, 8) under steps ``Q`` (K, 8, 8), over normal noise ``n`` of sigma
+    ``noise`` (K,). The sawtooth's Fourier series, ``(Q / pi) sum_k (-1)^k / k sin(2 pi k c /
+    Q)``, and its square's, ``Q^2 / 12 + (Q^2 / pi^2) sum_k (-1)^k / k^2 cos(2 pi k c / Q)``,
+    each term damped by the noise's characteristic function ``exp(-2 pi^2 k^2 sigma^2 /
+    Q^2)`` (white pixel noise is white over an orthonormal DCT, of the same sigma). Without
+    noise the error is determined, ``-c`` for a coefficient rounded to 0; under noise of half
+    a step or more, about 0 on average and uniform over the step."""
+    k = np.arange(1, _ROUNDING_TERMS + 1, dtype=np.float64)[:, None, None, None]
+    safe = np.where(steps > 0, steps, 1.0)
+    phase = 2.0 * np.pi * coefficients / safe
+    damping = np.exp(-2.0 * np.pi**2 * k**2 * (noise[:, None, None] / safe) ** 2)
+    sign = (-1.0) ** k
+    mean = safe / np.pi * (sign / k * np.sin(k * phase) * damping).sum(axis=0)
+    square = safe**2 / 12.0 + safe**2 / np.pi**2 * (sign / k**2 * np.cos(k * phase) * damping).sum(
+        axis=0
+    )
+    compressed = steps > 0
+    return np.where(compressed, mean, 0.0), np.where(
+        compressed, np.maximum(square - mean**2, 0.0), 0.0
+    )
+
+
+def _rounding_variance(
+    gray: npt.NDArray[np.generic], corner: npt.NDArray[np.intp], steps: FloatArray
+) -> FloatArray:
+    """(K, 8, 8) the variance of the rounding error of each coefficient of the JPEG blocks
+    whose top-left pixels (row, column) are ``corner`` (K, 2), under quantisation ``steps``.
+
+    A coefficient the decoded block has off 0 was rounded to the nearest multiple of its
+    step ``Q``: its error is uniform over the step, ``Q^2 / 12``. One at 0 was smaller than
+    ``Q / 2``, and its error is itself: the variance of a normal value with
+    ``|c| < Q / 2``, the normal's spread set by the share ``p0`` of these blocks that have
+    that coefficient at 0 (``p0 = 2 Phi(Q / 2 sigma) - 1``). Where the step is coarse
+    against what the sides put in the coefficient, the error of one at 0 is far under
+    ``Q^2 / 12``; on the ``jpeg`` renders' blocks at the tags' sides, 0.04-0.07 of it
+    (``data_synth``, JPEG quality 50-75), and 0.3-0.7 at quality 80-90."""
+    if not steps.any():
+        return np.zeros((len(corner), 8, 8))
+    rows = np.clip(corner[:, 0, None, None] + np.arange(8)[None, :, None], 0, gray.shape[0] - 1)
+    columns = np.clip(corner[:, 1, None, None] + np.arange(8)[None, None, :], 0, gray.shape[1] - 1)
+    coefficients = _JPEG_DCT @ (gray[rows, columns].astype(np.float64) - 128.0) @ _JPEG_DCT.T
+    half = steps / 2.0
+    zero = np.abs(coefficients) < half
+    p0 = np.clip(zero.mean(axis=0), 1e-3, 1.0 - 0.5 / len(corner))
+    a = ndtri((1.0 + p0) / 2.0)  # half the step over the normal's sigma
+    density = np.exp(-0.5 * a * a) / np.sqrt(2.0 * np.pi)
+    truncated = (half / a) ** 2 * (1.0 - 2.0 * a * density / p0)
+    out: FloatArray = np.where(zero, truncated, steps**2 / 12.0)
+    return out
+
+
 def _fit_edges(
     band: _Band,
     normal: FloatArray,
@@ -897,6 +1115,7 @@ def _fit_edges(
     steps: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None,
     sides: tuple[FloatArray, FloatArray] | None = None,
     stretch: FloatArray | None = None,
+    jpeg: _Jpeg | None = None,
 ) -> _Fit:
     """Batched fit of ``A(tau) + B(tau) Phi((n.x - rho) / s)`` to the pixels of E edges, with
     the neighbouring cells' steps where ``steps`` (per pixel ``bits, depth, outer, reach``,
@@ -911,7 +1130,9 @@ def _fit_edges(
     (each edge's ends ``p``, ``q``; the edges four a tag, in a row), the tag's sides are
     fitted again with its pooled levels held (``POOL_LEVELS``, :func:`_pooled_levels`).
     With ``stretch`` (E, 2; :func:`_stretch_model`) the edge width follows the lens's stretch
-    over the band: ``s`` is the width at the side's middle.
+    over the band: ``s`` is the width at the side's middle. With ``jpeg`` (T, 8, 8; the edges
+    four a tag, in a row), each tag's JPEG rounding variance per DCT coefficient, the lines'
+    covariance from it (:func:`_jpeg_lines`).
     """
     n_edges = len(rho)
     layout = _Layout.of(band.edge, n_edges)
@@ -990,19 +1211,39 @@ def _fit_edges(
     flat = np.abs(z.reshape(-1)[layout.dest]) > _FLAT_Z
     final = residual.reshape(-1)[layout.dest].astype(np.float64)
     factor = _correlation_inflation(final, band.edge, band.neighbours, n_edges, flat)
+    if jpeg is not None:
+        # JPEG's correlation of a plain tag's residuals is its rounding, which _jpeg_lines
+        # models: they are not scaled for it too.
+        modelled = np.repeat(jpeg.steps[jpeg.image].any(axis=(1, 2)) & jpeg.plain, 4)
+        factor = np.where(modelled, 1.0, factor)
     line_cov *= factor[:, None, None]
     if sides is not None:  # the levels' share, by their tag's sides' mean factor
         tag_factor = np.repeat(factor.reshape(-1, 4).mean(axis=1), 4)
         line_shared *= np.sqrt(tag_factor)[:, None, None]
     ok &= np.isfinite(line_cov).all(axis=(1, 2))
+    alpha, rho_out = params[:, _ALPHA], params[:, _RHO] + (n * origin).sum(-1)
+    line_jpeg = None
+    if jpeg is not None and band.at is not None:
+        free = np.ones_like(params, dtype=bool)
+        if pooled is not None:
+            free[np.ix_(pooled, _LEVELS)] = False
+        # The image noise under each tag: its sides' median residual RMS.
+        noise = np.median(rms.reshape(-1, 4), axis=1)
+        move = _about_origin(n, origin)
+        shift, line_jpeg = _jpeg_lines(params, layout, px, band, origin, jpeg, free, move, noise)
+        shift = np.where(np.isfinite(shift), shift, 0.0).reshape(-1, 2)
+        alpha = alpha - shift[:, 0]
+        rho_out = rho_out - shift[:, 1]
+        n = np.stack([np.cos(alpha), np.sin(alpha)], -1)
     return _Fit(
         n,
-        params[:, _RHO] + (n * origin).sum(-1),
+        rho_out,
         params[:, _S],
         params[:, _B0],
         ok,
         line_cov,
         line_shared,
+        line_jpeg,
     )
 
 
@@ -1170,6 +1411,7 @@ def refine_quads_many(
     *,
     max_shift: float = MAX_SHIFT_PX,
     cells: Sequence[Sequence[npt.ArrayLike | None]] | None = None,
+    quantisation: Sequence[Quantisation | None] | None = None,
 ) -> list[list[EdgeFit]]:
     """:func:`refine_quads` for several images (one camera) in one fit, per image the same
     result: every side's fit runs on its own, so it does not depend on the others, but the
@@ -1179,7 +1421,9 @@ def refine_quads_many(
     = white, quiet zone included) or None. Tags with cells under ``MODEL_CELL_PX`` whose
     cells are given are fitted with their data cells and quiet zone edge modelled, down to
     ``MIN_CELL_PX_KNOWN`` (the module docstring); the others with the plain step, down to
-    ``MIN_CELL_PX``."""
+    ``MIN_CELL_PX``. ``quantisation``, per image, is its JPEG compression
+    (``posekit.jpeg.Quantisation``) or None: the corners' covariance then holds the rounding's
+    error, which moves a whole side (:func:`_jpeg_lines`)."""
     quads_per_image = [np.asarray(c, dtype=np.float64).reshape(-1, 4, 2) for c in corners]
     sizes = [len(q) for q in quads_per_image]
     if sum(sizes) == 0:
@@ -1205,7 +1449,13 @@ def refine_quads_many(
         image = np.repeat(np.arange(len(sizes)), sizes)[fitted]
         chosen = [printed[i] for i in fitted]
         subset = (quads[fitted], across[fitted], cell_px[fitted], chosen)
-        done = _fit_tags(grays, image, *subset, use_camera, max_shift)
+        jpeg = None
+        if quantisation is not None and any(q is not None for q in quantisation):
+            none = np.zeros((8, 8))
+            steps = np.stack([none if q is None else q.table for q in quantisation])
+            plain = cell_px[fitted] >= JPEG_MODEL_CELL_PX
+            jpeg = _Jpeg(grays, image, steps, plain, use_camera)
+        done = _fit_tags(grays, image, *subset, use_camera, max_shift, jpeg)
         for i, fit in zip(fitted, done, strict=True):
             fits[i] = fit
     bounds = itertools.accumulate(sizes, initial=0)
@@ -1221,10 +1471,12 @@ def _fit_tags(
     printed: Sequence[npt.NDArray[np.bool_] | None],
     use_camera: Camera | None,
     max_shift: float,
+    jpeg: _Jpeg | None = None,
 ) -> list[EdgeFit]:
     """The edge fit of tags (T, 4, 2) in the images ``grays[image]`` (``image`` (T,), sorted),
     ``across`` cells from side to side, ``cell_px`` (T,) image pixels a cell along the
-    shortest side, their cells where ``printed`` gives them."""
+    shortest side, their cells where ``printed`` gives them, their image's JPEG rounding
+    variance (T, 8, 8) where ``jpeg`` gives it."""
     ideal = use_camera.undistort_points(quads) if use_camera is not None else quads
     # Band and blur are chosen in image pixels; the fit runs in ideal ones. ``scale``: ideal
     # pixels per image pixel across each side (1 without distortion; 3 and more at the rim
@@ -1266,7 +1518,7 @@ def _fit_tags(
     stretch = None
     if use_camera is not None and use_camera.has_distortion and STRETCH_BLUR:
         stretch = _stretch_model(quads, use_camera, normal)
-    fit = _fit_edges(band, normal, rho, scale, steps, (p, q), stretch)
+    fit = _fit_edges(band, normal, rho, scale, steps, (p, q), stretch, jpeg)
     blur = (fit.blur / scale).reshape(-1, 4)  # image pixels
     contrast = fit.contrast.reshape(-1, 4)
     n_fit = fit.normal.reshape(-1, 4, 2)
@@ -1279,6 +1531,7 @@ def _fit_tags(
         ideal_corners,
         fit.line_cov.reshape(-1, 4, 2, 2),
         fit.line_shared.reshape(-1, 4, 2, 6),
+        fit.line_jpeg,
     )
     if use_camera is not None:
         refined = use_camera.distort_points(ideal_corners)
@@ -1500,12 +1753,14 @@ def _corner_covariance(
     corners: FloatArray,
     line_cov: FloatArray,
     line_shared: FloatArray | None = None,
+    line_jpeg: FloatArray | None = None,
 ) -> FloatArray:
     """Covariance (T, 8, 8) of the corners (x0, y0, ..., x3, y3) from each side's (angle, rho)
     covariance (T, 4, 2, 2), sides independent, plus, with ``line_shared`` (T, 4, 2, k), what
-    their shared levels move them by together (:func:`_line_covariance`). Corner i is where
-    side i-1 meets side i: n_k . c = rho_k, so n_k . dc = d rho_k - (dn_k/dalpha . c) d
-    alpha_k."""
+    their shared levels move them by together (:func:`_line_covariance`), and with
+    ``line_jpeg`` (T, 8, 8) the JPEG rounding's covariance of all four (:func:`_jpeg_lines`).
+    Corner i is where side i-1 meets side i: n_k . c = rho_k, so n_k . dc = d rho_k - (dn_k /
+    dalpha . c) d alpha_k."""
     T = len(normals)
     prev = np.roll(normals, 1, axis=1)  # side i-1 of corner i, (T, 4, 2)
     det = prev[..., 0] * normals[..., 1] - prev[..., 1] * normals[..., 0]
@@ -1529,6 +1784,9 @@ def _corner_covariance(
     if line_shared is not None:
         together = (by_side @ line_shared).sum(axis=1)  # (T, 8, k)
         result += together @ together.transpose(0, 2, 1)
+    if line_jpeg is not None:
+        every = by_side.transpose(0, 2, 1, 3).reshape(T, 8, 8)  # (T, corner coord, line param)
+        result += every @ line_jpeg @ every.transpose(0, 2, 1)
     return result
 
 

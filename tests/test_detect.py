@@ -904,7 +904,9 @@ def test_the_corner_covariance_moves_the_sides_together_with_their_shared_levels
     monkeypatch.setattr(
         posekit.refine,
         "_corner_covariance",
-        lambda normals, corners, line_cov, line_shared=None: covariance(normals, corners, line_cov),
+        lambda normals, corners, line_cov, line_shared=None, line_jpeg=None: covariance(
+            normals, corners, line_cov
+        ),
     )
     apart = variance_ratios()
     assert np.mean(apart) > 1.2 * np.mean(together), (together, apart)
@@ -951,9 +953,10 @@ def test_edge_fit_covariance_counts_jpegs_correlated_residuals(
 ) -> None:
     """On the ``small`` renders (JPEG 80) neighbouring residuals correlate, so the edge fit's
     independent-pixel covariance is too small: on these 20 scenes the corners' chi-square per
-    degree of freedom against the truth is 1.81 without the scaling, and 1.19 scaled by the
-    correlation on each side's flat part (2.14 and 1.41 before the sides shared their tag's
-    levels)."""
+    degree of freedom against the truth is 1.34 without the scaling, and 0.95 scaled by the
+    correlation on each side's flat part (1.81 and 1.19 before the JPEG rounding's own
+    covariance, ``posekit.refine._jpeg_lines``; 2.14 and 1.41 before the sides shared their
+    tag's levels)."""
     from data_synth.evaluate import corner_chi2, detector_for, match_detections
     from posekit import refine
 
@@ -973,4 +976,70 @@ def test_edge_fit_covariance_counts_jpegs_correlated_residuals(
     scaled = chi2_mean()
     monkeypatch.setattr(refine, "MAX_CORRELATION", 0.0)
     unscaled = chi2_mean()
-    assert scaled < 1.4 and unscaled > 1.3 * scaled, (scaled, unscaled)
+    assert 0.8 < scaled < 1.25 and unscaled > 1.3 * scaled, (scaled, unscaled)
+
+
+def test_edge_fit_covariance_holds_jpegs_rounding(monkeypatch: pytest.MonkeyPatch) -> None:
+    """JPEG's rounding error is smooth over each 8x8 block, so it moves a whole side where the
+    edge crosses the blocks at one phase, and a large tag's residuals, which average it down
+    along the side, do not show it. posekit reads the image's quantisation back from its
+    pixels (``posekit.jpeg``) and adds the rounding's covariance of the lines
+    (``posekit.refine._jpeg_lines``). On the `jpeg` renders (quality 50-75) the corners'
+    chi-square per degree of freedom against the truth is 0.93 with it and 2.33 without
+    (20 scenes, seed 0, 54 tags)."""
+    from data_synth.evaluate import corner_chi2, detector_for, match_detections
+    from data_synth.presets import make_scenes
+    from data_synth.render import render_scene
+    from posekit.jpeg import Quantisation
+
+    scenes = [(render_scene(spec), spec) for spec in make_scenes("jpeg", 20, seed=0)]
+
+    def chi2_mean() -> float:
+        values = []
+        for (image, truths), spec in scenes:
+            camera = spec.camera.to_camera(spec.width, spec.height)
+            found = detector_for(truths, camera).detect(image)
+            for m in match_detections(found, truths)[0]:
+                whole = m.truth.visible_fraction >= 1
+                if m.detection is not None and m.detection.refined and whole:
+                    values.append(corner_chi2(m, camera))
+        assert len(values) >= 40
+        return float(np.nanmean(values))
+
+    held = chi2_mean()
+    monkeypatch.setattr(Quantisation, "from_image", lambda gray: None)
+    without = chi2_mean()
+    assert 0.8 <= held <= 1.25 and without > 1.6, (held, without)
+
+
+def test_jpegs_rounding_is_taken_off_large_tags_sides(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Where a tag's cells are 8 px or more, the JPEG blocks at its sides hold its border and
+    quiet zone only: the fitted quad, compressed block by block with the image's steps,
+    predicts the rounding error that moved each side (``posekit.refine._jpeg_lines``), and
+    the fit takes it off. On the `jpeg` renders' tags with sides over 120 px (quality
+    50-75), the corners' mean error is 0.0144 px with it and 0.0295 px without (40 scenes,
+    seed 0, 27 tags); on 60 scenes, 0.0139 against 0.0293, and 0.0091 uncompressed."""
+    from data_synth.evaluate import detector_for, match_detections
+    from data_synth.presets import make_scenes
+    from data_synth.render import render_scene
+    from posekit import refine
+
+    scenes = [(render_scene(spec), spec) for spec in make_scenes("jpeg", 40, seed=0)]
+
+    def large_tags_error() -> float:
+        errors = []
+        for (image, truths), spec in scenes:
+            camera = spec.camera.to_camera(spec.width, spec.height)
+            for m in match_detections(detector_for(truths, camera).detect(image), truths)[0]:
+                det = m.detection
+                if det is None or not det.refined or m.truth.visible_fraction < 1:
+                    continue
+                if np.linalg.norm(np.roll(det.corners, -1, 0) - det.corners, axis=1).mean() > 120:
+                    errors.append(np.linalg.norm(det.corners - m.truth.corners, axis=1).mean())
+        assert len(errors) >= 20
+        return float(np.mean(errors))
+
+    taken_off = large_tags_error()
+    monkeypatch.setattr(refine, "JPEG_MODEL_CELL_PX", np.inf)
+    left_in = large_tags_error()
+    assert taken_off < 0.7 * left_in, (taken_off, left_in)
