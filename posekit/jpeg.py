@@ -49,13 +49,13 @@ IJG_LUMINANCE = np.array(
 _MAX_BLOCKS = 256
 #: A coefficient's step is measured from at least this many values off 0.
 _MIN_VALUES = 12
-#: A candidate step holds a coefficient's values when their mean squared distance to its
-#: multiples (all but the largest tenth) is under this share of what values spread evenly
-#: give (q^2 / 12, about 0.8 of it trimmed so) and under ``_MAX_RESIDUAL`` grey levels
-#: squared or (0.14 q)^2: a decoder's rounding gives about 1 / 12 (0.06 trimmed), more for
-#: large steps.
-_HOLD_SHARE = 0.45
-_MAX_RESIDUAL = 0.3
+#: A candidate step ``q`` holds a coefficient's values when this share of them lies within
+#: ``max(_NEAR, _NEAR_SHARE q)`` of its multiples: a decoder's rounding leaves them within
+#: about 0.3 (99 % within 0.75), where values spread evenly would be there 2 ``_NEAR`` / q of
+#: the time (75 % at q = 2, 20 % from q = 8 on).
+_HOLD_SHARE = 0.9
+_NEAR = 0.75
+_NEAR_SHARE = 0.1
 #: Largest step tried.
 _MAX_STEP = 128
 #: An image counts as JPEG-compressed when this many coefficients show a step of 2 or more.
@@ -166,13 +166,8 @@ def _step(values: FloatArray) -> int:
         return 0
     q = np.arange(top, 1, -1, dtype=np.float64)[:, None]
     residual = off[None, :] - q * np.round(off[None, :] / q)
-    # The mean square of all but the largest tenth (a clipped neighbour's, or a smoothing
-    # filter's, outliers).
-    keep = len(off) - len(off) // 10
-    squares = np.partition(residual * residual, keep - 1, axis=1)[:, :keep]
-    mean_square = squares.mean(axis=1)
-    q2 = q[:, 0] ** 2
-    holds = mean_square < np.minimum(_HOLD_SHARE * q2 / 12.0, np.maximum(_MAX_RESIDUAL, 0.02 * q2))
+    near = np.abs(residual) < np.maximum(_NEAR, _NEAR_SHARE * q)
+    holds = near.mean(axis=1) >= _HOLD_SHARE
     return int(q[np.argmax(holds), 0]) if holds.any() else 0
 
 

@@ -332,7 +332,9 @@ def _neighbour_pairs(
 #: The values an image of each integer type clips its light to (its darkest and brightest).
 #: A pixel there says only that the light was at least (at most) that: the fit clips its
 #: model there too (:func:`_evaluate`).
-_JPEG_DCT = dct_matrix()
+#: The 8x8 block DCT as one 64x64 matrix on row-major blocks: ``vec(D X D') = (D kron D)
+#: vec(X)``, so that many blocks transform in one matrix product.
+_BLOCK_DCT = np.kron(dct_matrix(), dct_matrix())
 
 _CLIPPED_AT = {np.dtype(np.uint8): (0.0, 255.0), np.dtype(np.uint16): (0.0, 65535.0)}
 
@@ -984,41 +986,58 @@ def _jpeg_lines(
     response = move @ inverse[:, :2]  # (E, 2, 8)
     weights = np.matmul(response[layout.owner].astype(np.float32), J)  # (blocks, 2, _BLOCK)
     g = weights.transpose(0, 2, 1).reshape(-1, 2)[layout.dest].astype(np.float64)  # (P, 2)
-    # One row per (tag, block of its image) that its sides' pixels are in.
-    tag = edge // 4
-    key = (tag.astype(np.int64) << 40) | ((at[:, 1] // 8).astype(np.int64) << 20) | (at[:, 0] // 8)
-    keys, block = np.unique(key, return_inverse=True)
+    # Pieces: one per (side, block of its image) that the side's pixels are in; blocks: one
+    # per (tag, block), which its pieces share (a block at a corner holds two sides).
+    block_x, block_y = at[:, 0] // 8, at[:, 1] // 8
+    key = (edge.astype(np.int64) << 40) | (block_y.astype(np.int64) << 20) | block_x
+    pieces, piece = np.unique(key, return_inverse=True)
+    piece_edge = (pieces >> 40).astype(np.intp)
+    place = (piece * 64 + (at[:, 1] % 8) * 8 + at[:, 0] % 8) * 2
+    size = len(pieces) * 128
+    weights_by_piece = np.bincount(place, g[:, 0], size) + np.bincount(place + 1, g[:, 1], size)
+    # Each piece's DCT of its side's (angle, rho) weights, (R, 2, 64).
+    G = weights_by_piece.reshape(-1, 64, 2).transpose(0, 2, 1) @ _BLOCK_DCT.T
+    keys, block = np.unique((pieces >> 42 << 40) | (pieces & ((1 << 40) - 1)), return_inverse=True)
     block_tag = (keys >> 40).astype(np.intp)
     corner = np.stack([(keys >> 20) & 0xFFFFF, keys & 0xFFFFF], -1).astype(np.intp) * 8
-    within = (at[:, 1] % 8) * 8 + at[:, 0] % 8
-    place = (block * 64 + within) * 8 + (edge % 4) * 2
-    size = len(keys) * 64 * 8
-    W = np.bincount(place, g[:, 0], size) + np.bincount(place + 1, g[:, 1], size)
-    D = _JPEG_DCT
-    G = np.einsum("ua,kabc,vb->kuvc", D, W.reshape(-1, 8, 8, 8), D, optimize=True)
-    variance = np.empty((len(keys), 8, 8))
+    variance = np.empty((len(keys), 64))
     plain = jpeg.plain[block_tag]
     block_image = jpeg.image[block_tag]
     for i in np.unique(block_image[~plain]):
         rows = np.flatnonzero((block_image == i) & ~plain)
-        variance[rows] = _rounding_variance(jpeg.grays[i], corner[rows], jpeg.steps[i])
-    shift = np.zeros((n_tags, 8))
+        variance[rows] = _rounding_variance(jpeg.grays[i], corner[rows], jpeg.steps[i]).reshape(
+            -1, 64
+        )
+    shift = np.zeros((len(params), 2))
     modelled = np.flatnonzero(plain)
     if len(modelled):
-        # Each block's side: the one most of its band pixels are of (for its levels).
-        count = np.zeros((len(keys), 4))
-        np.add.at(count, (block, edge % 4), 1.0)
+        # Each block's side for its levels: the piece with the most pixels.
+        count = np.bincount(piece, minlength=len(pieces))
+        order = np.lexsort((-count, block))
+        biggest = order[np.r_[0, np.flatnonzero(np.diff(block[order])) + 1]]  # one per block
         k_tag = block_tag[modelled]
-        model = _quad_blocks(
-            params, origin, k_tag, count[modelled].argmax(1), corner[modelled], jpeg.camera
-        )
+        side = piece_edge[biggest[modelled]] % 4
+        model = _quad_blocks(params, origin, k_tag, side, corner[modelled], jpeg.camera)
         steps = jpeg.steps[jpeg.image[k_tag]]
-        coefficients = D @ (model - 128.0) @ D.T
-        expected, variance[modelled] = _rounding_moments(coefficients, steps, noise[k_tag])
-        np.add.at(shift, k_tag, np.einsum("kuvc,kuv->kc", G[modelled], expected))
-    per_block = np.einsum("kuvc,kuv,kuvd->kcd", G, variance, G, optimize=True)
+        coefficients = ((model - 128.0).reshape(-1, 64) @ _BLOCK_DCT.T).reshape(-1, 8, 8)
+        expected = np.zeros((len(keys), 64))
+        mean, spread = _rounding_moments(coefficients, steps, noise[k_tag])
+        expected[modelled], variance[modelled] = mean.reshape(-1, 64), spread.reshape(-1, 64)
+        moved = (G * expected[block][:, None, :]).sum(axis=2)  # (R, 2)
+        np.add.at(shift, piece_edge, moved)
+    # Per tag, the sum over its blocks of G' V G, with each block's pieces in their sides'
+    # columns: X (K, 8, 64) is sqrt(V) G there.
+    X = np.zeros((len(keys), 8, 64))
+    column = (piece_edge % 4) * 2
+    scaled = G * np.sqrt(variance)[block][:, None, :]
+    X[block, column] = scaled[:, 0]
+    X[block, column + 1] = scaled[:, 1]
+    bounds = np.searchsorted(block_tag, np.arange(n_tags + 1))
     covariance = np.zeros((n_tags, 8, 8))
-    np.add.at(covariance, block_tag, per_block)
+    for t in np.unique(block_tag):
+        rows = X[bounds[t] : bounds[t + 1]].transpose(1, 0, 2).reshape(8, -1)
+        covariance[t] = rows @ rows.T
+    shift = shift.reshape(n_tags, 8)
     return shift, covariance
 
 
@@ -1096,7 +1115,8 @@ def _rounding_variance(
         return np.zeros((len(corner), 8, 8))
     rows = np.clip(corner[:, 0, None, None] + np.arange(8)[None, :, None], 0, gray.shape[0] - 1)
     columns = np.clip(corner[:, 1, None, None] + np.arange(8)[None, None, :], 0, gray.shape[1] - 1)
-    coefficients = _JPEG_DCT @ (gray[rows, columns].astype(np.float64) - 128.0) @ _JPEG_DCT.T
+    pixels = gray[rows, columns].astype(np.float64) - 128.0
+    coefficients = (pixels.reshape(-1, 64) @ _BLOCK_DCT.T).reshape(-1, 8, 8)
     half = steps / 2.0
     zero = np.abs(coefficients) < half
     p0 = np.clip(zero.mean(axis=0), 1e-3, 1.0 - 0.5 / len(corner))

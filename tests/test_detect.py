@@ -1043,3 +1043,25 @@ def test_jpegs_rounding_is_taken_off_large_tags_sides(monkeypatch: pytest.Monkey
     monkeypatch.setattr(refine, "JPEG_MODEL_CELL_PX", np.inf)
     left_in = large_tags_error()
     assert taken_off < 0.7 * left_in, (taken_off, left_in)
+
+
+@pytest.mark.parametrize("step", [4.0, 16.0, 60.0])
+def test_jpegs_rounding_moments_are_the_sampled_ones(step: float) -> None:
+    """The mean and variance of ``Q round((c + n) / Q) - (c + n)`` over normal noise, from
+    the sawtooth's damped Fourier series (``posekit.refine._rounding_moments``), against
+    50 000 samples: little noise gives the rounding itself, noise of half a step or more none
+    on average and ``Q^2 / 12`` spread."""
+    from posekit.refine import _rounding_moments
+
+    rng = np.random.default_rng(5)
+    c = np.linspace(-1.7 * step, 1.7 * step, 64).reshape(1, 8, 8)
+    steps = np.full_like(c, step)
+    for sigma in (step / 20, step / 6, step / 2):
+        mean, variance = _rounding_moments(c, steps, np.array([sigma]))
+        n = rng.normal(0.0, sigma, (50_000, 1, 1, 1))
+        error = step * np.round((c + n) / step) - (c + n)
+        np.testing.assert_allclose(mean, error.mean(axis=0), atol=0.02 * step)
+        np.testing.assert_allclose(variance, error.var(axis=0), atol=0.01 * step**2)
+    far, spread = _rounding_moments(c, steps, np.array([step]))
+    np.testing.assert_allclose(far, 0.0, atol=1e-6 * step)
+    np.testing.assert_allclose(spread, step**2 / 12.0, rtol=1e-6)
