@@ -948,6 +948,25 @@ def test_a_quad_with_its_corners_on_a_line_is_refused_not_an_error(with_cells: b
         np.testing.assert_array_equal(fit.corners, corners[0])
 
 
+def _refined_chi2_mean(
+    scenes: list[tuple[tuple[np.ndarray, list[TagTruth]], SceneSpec]], whole_only: bool = False
+) -> float:
+    """The mean corner chi-square per degree of freedom (``data_synth.evaluate.corner_chi2``)
+    of the refined tags posekit finds in rendered ``scenes`` (only those fully in view with
+    ``whole_only``), over at least 40."""
+    from data_synth.evaluate import corner_chi2, detector_for, match_detections
+
+    values = []
+    for (image, truths), spec in scenes:
+        camera = spec.camera.to_camera(spec.width, spec.height)
+        for m in match_detections(detector_for(truths, camera).detect(image), truths)[0]:
+            whole = m.truth.visible_fraction >= 1 or not whole_only
+            if m.detection is not None and m.detection.refined and whole:
+                values.append(corner_chi2(m, camera))
+    assert len(values) >= 40
+    return float(np.nanmean(values))
+
+
 def test_edge_fit_covariance_counts_jpegs_correlated_residuals(
     monkeypatch: pytest.MonkeyPatch, small_renders: list
 ) -> None:
@@ -957,25 +976,11 @@ def test_edge_fit_covariance_counts_jpegs_correlated_residuals(
     correlation on each side's flat part (1.81 and 1.19 before the JPEG rounding's own
     covariance, ``posekit.refine._jpeg_lines``; 2.14 and 1.41 before the sides shared their
     tag's levels)."""
-    from data_synth.evaluate import corner_chi2, detector_for, match_detections
     from posekit import refine
 
-    scenes = small_renders
-
-    def chi2_mean() -> float:
-        values = []
-        for (image, truths), spec in scenes:
-            camera = spec.camera.to_camera(spec.width, spec.height)
-            found = detector_for(truths, camera).detect(image)
-            for m in match_detections(found, truths)[0]:
-                if m.detection is not None and m.detection.refined:
-                    values.append(corner_chi2(m, camera))
-        assert len(values) >= 40
-        return float(np.nanmean(values))
-
-    scaled = chi2_mean()
+    scaled = _refined_chi2_mean(small_renders)
     monkeypatch.setattr(refine, "MAX_CORRELATION", 0.0)
-    unscaled = chi2_mean()
+    unscaled = _refined_chi2_mean(small_renders)
     assert 0.8 < scaled < 1.25 and unscaled > 1.3 * scaled, (scaled, unscaled)
 
 
@@ -987,28 +992,14 @@ def test_edge_fit_covariance_holds_jpegs_rounding(monkeypatch: pytest.MonkeyPatc
     (``posekit.refine._jpeg_lines``). On the `jpeg` renders (quality 50-75) the corners'
     chi-square per degree of freedom against the truth is 0.93 with it and 2.33 without
     (20 scenes, seed 0, 54 tags)."""
-    from data_synth.evaluate import corner_chi2, detector_for, match_detections
     from data_synth.presets import make_scenes
     from data_synth.render import render_scene
     from posekit.jpeg import Quantisation
 
     scenes = [(render_scene(spec), spec) for spec in make_scenes("jpeg", 20, seed=0)]
-
-    def chi2_mean() -> float:
-        values = []
-        for (image, truths), spec in scenes:
-            camera = spec.camera.to_camera(spec.width, spec.height)
-            found = detector_for(truths, camera).detect(image)
-            for m in match_detections(found, truths)[0]:
-                whole = m.truth.visible_fraction >= 1
-                if m.detection is not None and m.detection.refined and whole:
-                    values.append(corner_chi2(m, camera))
-        assert len(values) >= 40
-        return float(np.nanmean(values))
-
-    held = chi2_mean()
+    held = _refined_chi2_mean(scenes, whole_only=True)
     monkeypatch.setattr(Quantisation, "from_image", lambda gray: None)
-    without = chi2_mean()
+    without = _refined_chi2_mean(scenes, whole_only=True)
     assert 0.8 <= held <= 1.25 and without > 1.6, (held, without)
 
 
