@@ -5,9 +5,10 @@ coefficient (the quantisation table); the decoder returns the block from those m
 Transformed again, a decoded block's coefficients lie within about 0.3 grey levels of
 multiples of the steps (the decoder's rounding to integers), where an image that was never
 compressed has them anywhere. :meth:`Quantisation.from_image` reads the luminance steps back
-so: for each coefficient, the largest step whose multiples hold its values. Steps the image
-cannot show (a coefficient always rounded to 0) are filled from the IJG table (the one libjpeg,
-OpenCV and most cameras scale by a quality) at the quality that fits the measured ones best.
+so: for each of the 20 lowest AC frequencies, the largest step whose multiples hold its
+values. The other steps (the DC's, the high frequencies', and any the image cannot show, a
+coefficient always rounded to 0) are filled from the IJG table (the one libjpeg, OpenCV and
+most cameras scale by a quality) at the quality that fits the measured ones best.
 
 ``posekit.refine`` uses the steps for the part of a line's uncertainty that its residuals
 cannot show: JPEG's error is smooth over a block, so it moves a whole side where the edge
