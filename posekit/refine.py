@@ -329,13 +329,13 @@ def _neighbour_pairs(
     return np.concatenate([across, along])
 
 
-#: The values an image of each integer type clips its light to (its darkest and brightest).
-#: A pixel there says only that the light was at least (at most) that: the fit clips its
-#: model there too (:func:`_evaluate`).
 #: The 8x8 block DCT as one 64x64 matrix on row-major blocks: ``vec(D X D') = (D kron D)
 #: vec(X)``, so that many blocks transform in one matrix product.
 _BLOCK_DCT = np.kron(dct_matrix(), dct_matrix())
 
+#: The values an image of each integer type clips its light to (its darkest and brightest).
+#: A pixel there says only that the light was at least (at most) that: the fit clips its
+#: model there too (:func:`_evaluate`).
 _CLIPPED_AT = {np.dtype(np.uint8): (0.0, 255.0), np.dtype(np.uint16): (0.0, 65535.0)}
 
 
@@ -997,6 +997,7 @@ def _jpeg_lines(
     weights_by_piece = np.bincount(place, g[:, 0], size) + np.bincount(place + 1, g[:, 1], size)
     # Each piece's DCT of its side's (angle, rho) weights, (R, 2, 64).
     G = weights_by_piece.reshape(-1, 64, 2).transpose(0, 2, 1) @ _BLOCK_DCT.T
+    # A piece's block key: its edge's tag (edge = 4 tag + side, so edge >> 2) over its block.
     keys, block = np.unique((pieces >> 42 << 40) | (pieces & ((1 << 40) - 1)), return_inverse=True)
     block_tag = (keys >> 40).astype(np.intp)
     corner = np.stack([(keys >> 20) & 0xFFFFF, keys & 0xFFFFF], -1).astype(np.intp) * 8
