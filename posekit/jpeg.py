@@ -28,7 +28,7 @@ import numpy.typing as npt
 
 from posekit.validation import FloatArray
 
-__all__ = ["IJG_LUMINANCE", "Quantisation", "dct_matrix", "ijg_table"]
+__all__ = ["IJG_LUMINANCE", "Quantisation", "dct_blocks", "dct_matrix", "ijg_table"]
 
 #: The IJG (libjpeg) luminance table at quality 50 (ITU T.81, Annex K, Table K.1), row-major
 #: over (vertical, horizontal) frequency.
@@ -85,6 +85,15 @@ def dct_matrix() -> FloatArray:
     return out
 
 
+def dct_blocks(blocks: FloatArray) -> FloatArray:
+    """The orthonormal DCT of each 8x8 block of ``blocks`` (..., 8, 8), as JPEG takes it:
+    ``D @ block @ D.T`` (:func:`dct_matrix`), all blocks in one matrix product
+    (``vec(D X D') = (D kron D) vec(X)`` on row-major blocks)."""
+    flat = np.asarray(blocks, dtype=np.float64).reshape(-1, 64)
+    out: FloatArray = (flat @ _BLOCK_DCT.T).reshape(np.shape(blocks))
+    return out
+
+
 def ijg_table(quality: float) -> FloatArray:
     """The IJG luminance table at ``quality`` (1-100), as libjpeg's ``jpeg_set_quality``
     scales it: ``5000 / q`` percent under 50, ``200 - 2 q`` from 50; steps 1 to 255."""
@@ -135,8 +144,7 @@ class Quantisation:
         if len(usable) < _MIN_VALUES:
             return None
         picked = usable[np.linspace(0, len(usable) - 1, min(len(usable), _MAX_BLOCKS)).astype(int)]
-        D = dct_matrix()
-        coefficients = D @ (blocks[picked].astype(np.float64) - 128.0) @ D.T  # (N, 8, 8)
+        coefficients = dct_blocks(blocks[picked].astype(np.float64) - 128.0)  # (N, 8, 8)
         values = coefficients.reshape(len(picked), 64).T  # (64, N)
         flat = np.zeros(64)
         for k, at in enumerate(_MEASURED_ORDER):
@@ -180,3 +188,5 @@ def _ijg_quality(steps: FloatArray, measured: npt.NDArray[np.bool_]) -> int:
 
 #: log of :func:`ijg_table` at qualities 1 to 100.
 _LOG_TABLES = np.log(np.stack([ijg_table(q) for q in range(1, 101)]))
+#: :func:`dct_matrix` on row-major 8x8 blocks as one 64x64 matrix (:func:`dct_blocks`).
+_BLOCK_DCT = np.kron(dct_matrix(), dct_matrix())

@@ -51,7 +51,7 @@ from scipy.special import ndtr, ndtri
 
 from posekit.camera import Camera, corners_jacobian
 from posekit.errors import InvalidInputError
-from posekit.jpeg import Quantisation, dct_matrix
+from posekit.jpeg import Quantisation, dct_blocks
 from posekit.validation import FloatArray
 
 __all__ = [
@@ -328,10 +328,6 @@ def _neighbour_pairs(
     along = np.stack([mine[theirs >= 0], theirs[theirs >= 0]], -1)
     return np.concatenate([across, along])
 
-
-#: The 8x8 block DCT as one 64x64 matrix on row-major blocks: ``vec(D X D') = (D kron D)
-#: vec(X)``, so that many blocks transform in one matrix product.
-_BLOCK_DCT = np.kron(dct_matrix(), dct_matrix())
 
 #: The values an image of each integer type clips its light to (its darkest and brightest).
 #: A pixel there says only that the light was at least (at most) that: the fit clips its
@@ -937,7 +933,6 @@ def _jpeg_lines(
     origin: FloatArray,
     jpeg: _Jpeg,
     free: npt.NDArray[np.bool_],
-    move: FloatArray,
     noise: FloatArray,
 ) -> tuple[FloatArray, FloatArray]:
     """What JPEG's rounding did to each tag's four lines (E = 4 T edges, a tag's four in a
@@ -946,8 +941,8 @@ def _jpeg_lines(
     besides.
 
     A pixel error ``e`` moves an edge's parameters by ``(J'J)^-1 J' e`` (the fit's linear
-    response at its end, over the parameters that were ``free``; ``move`` (E, 2, 2) takes
-    (angle, rho about the band's mean point ``origin``) to (angle, rho)). So a line moves by
+    response at its end, over the parameters that were ``free``; the line's (angle, rho
+    about the band's mean point ``origin``) taken to (angle, rho)). So a line moves by
     ``sum_p g_p e_p`` and, a block at a time, by ``sum_uv G_uv eps_uv``: ``G`` the DCT of the
     weights ``g`` over the block, ``eps`` the rounding error of its coefficients.
 
@@ -983,7 +978,8 @@ def _jpeg_lines(
     both = free[:, :, None] & free[:, None, :]
     with np.errstate(all="ignore"):
         inverse = np.where(both, _inverse(np.where(both, JtJ, np.eye(_N))), 0.0)
-    response = move @ inverse[:, :2]  # (E, 2, 8)
+    normal = np.stack([np.cos(params[:, _ALPHA]), np.sin(params[:, _ALPHA])], -1)
+    response = _about_origin(normal, origin) @ inverse[:, :2]  # (E, 2, 8)
     weights = np.matmul(response[layout.owner].astype(np.float32), J)  # (blocks, 2, _BLOCK)
     g = weights.transpose(0, 2, 1).reshape(-1, 2)[layout.dest].astype(np.float64)  # (P, 2)
     # Pieces: one per (side, block of its image) that the side's pixels are in; blocks: one
@@ -996,7 +992,8 @@ def _jpeg_lines(
     size = len(pieces) * 128
     weights_by_piece = np.bincount(place, g[:, 0], size) + np.bincount(place + 1, g[:, 1], size)
     # Each piece's DCT of its side's (angle, rho) weights, (R, 2, 64).
-    G = weights_by_piece.reshape(-1, 64, 2).transpose(0, 2, 1) @ _BLOCK_DCT.T
+    by_parameter = weights_by_piece.reshape(-1, 64, 2).transpose(0, 2, 1)
+    G = dct_blocks(by_parameter.reshape(-1, 2, 8, 8)).reshape(-1, 2, 64)
     # A piece's block key: its edge's tag (edge = 4 tag + side, so edge >> 2) over its block.
     keys, block = np.unique((pieces >> 42 << 40) | (pieces & ((1 << 40) - 1)), return_inverse=True)
     block_tag = (keys >> 40).astype(np.intp)
@@ -1020,7 +1017,7 @@ def _jpeg_lines(
         side = piece_edge[biggest[modelled]] % 4
         model = _quad_blocks(params, origin, k_tag, side, corner[modelled], jpeg.camera)
         steps = jpeg.steps[jpeg.image[k_tag]]
-        coefficients = ((model - 128.0).reshape(-1, 64) @ _BLOCK_DCT.T).reshape(-1, 8, 8)
+        coefficients = dct_blocks(model - 128.0)
         expected = np.zeros((len(keys), 64))
         mean, spread = _rounding_moments(coefficients, steps, noise[k_tag])
         expected[modelled], variance[modelled] = mean.reshape(-1, 64), spread.reshape(-1, 64)
@@ -1042,6 +1039,17 @@ def _jpeg_lines(
     return shift, covariance
 
 
+def _block_pixels(
+    corner: npt.NDArray[np.intp],
+) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
+    """The rows and columns (K, 8, 8) of the pixels of the 8x8 blocks whose top-left pixels
+    (row, column) are ``corner`` (K, 2)."""
+    offset = np.arange(8)
+    rows = np.broadcast_to(corner[:, 0, None, None] + offset[None, :, None], (len(corner), 8, 8))
+    columns = np.broadcast_to(corner[:, 1, None, None] + offset[None, None, :], (len(corner), 8, 8))
+    return rows, columns
+
+
 def _quad_blocks(
     params: FloatArray,
     origin: FloatArray,
@@ -1054,9 +1062,8 @@ def _quad_blocks(
     (row, column) ``corner`` (K, 2): ``A + B (1 - prod_e Phi(-z_e))``, ``z_e`` each of its four
     lines' signed distance out of the tag over its edge width, ``A`` and ``B`` the levels of
     side ``side`` (K,) at its band's middle."""
-    rows = corner[:, 0, None, None] + np.arange(8)[None, :, None] + np.zeros((1, 1, 8))
-    columns = corner[:, 1, None, None] + np.zeros((1, 8, 1)) + np.arange(8)[None, None, :]
-    points = np.stack([columns, rows], -1).reshape(-1, 2)
+    rows, columns = _block_pixels(corner)
+    points = np.stack([columns, rows], -1).reshape(-1, 2).astype(np.float64)
     if camera is not None:
         points = camera.undistort_points(points)
     x, y = points[:, 0].reshape(-1, 8, 8), points[:, 1].reshape(-1, 8, 8)
@@ -1114,10 +1121,9 @@ def _rounding_variance(
     (``data_synth``, JPEG quality 50-75), and 0.3-0.7 at quality 80-90."""
     if not steps.any():
         return np.zeros((len(corner), 8, 8))
-    rows = np.clip(corner[:, 0, None, None] + np.arange(8)[None, :, None], 0, gray.shape[0] - 1)
-    columns = np.clip(corner[:, 1, None, None] + np.arange(8)[None, None, :], 0, gray.shape[1] - 1)
-    pixels = gray[rows, columns].astype(np.float64) - 128.0
-    coefficients = (pixels.reshape(-1, 64) @ _BLOCK_DCT.T).reshape(-1, 8, 8)
+    rows, columns = _block_pixels(corner)
+    rows, columns = np.minimum(rows, gray.shape[0] - 1), np.minimum(columns, gray.shape[1] - 1)
+    coefficients = dct_blocks(gray[rows, columns].astype(np.float64) - 128.0)
     half = steps / 2.0
     zero = np.abs(coefficients) < half
     p0 = np.clip(zero.mean(axis=0), 1e-3, 1.0 - 0.5 / len(corner))
@@ -1151,9 +1157,10 @@ def _fit_edges(
     (each edge's ends ``p``, ``q``; the edges four a tag, in a row), the tag's sides are
     fitted again with its pooled levels held (``POOL_LEVELS``, :func:`_pooled_levels`).
     With ``stretch`` (E, 2; :func:`_stretch_model`) the edge width follows the lens's stretch
-    over the band: ``s`` is the width at the side's middle. With ``jpeg`` (T, 8, 8; the edges
-    four a tag, in a row), each tag's JPEG rounding variance per DCT coefficient, the lines'
-    covariance from it (:func:`_jpeg_lines`).
+    over the band: ``s`` is the width at the side's middle. With ``jpeg`` (the edges four a
+    tag, in a row), the images' JPEG compression: the lines' covariance from its rounding,
+    and on tags ``jpeg.plain`` the rounding's expected shift taken off the lines
+    (:func:`_jpeg_lines`).
     """
     n_edges = len(rho)
     layout = _Layout.of(band.edge, n_edges)
@@ -1250,8 +1257,7 @@ def _fit_edges(
             free[np.ix_(pooled, _LEVELS)] = False
         # The image noise under each tag: its sides' median residual RMS.
         noise = np.median(rms.reshape(-1, 4), axis=1)
-        move = _about_origin(n, origin)
-        shift, line_jpeg = _jpeg_lines(params, layout, px, band, origin, jpeg, free, move, noise)
+        shift, line_jpeg = _jpeg_lines(params, layout, px, band, origin, jpeg, free, noise)
         shift = np.where(np.isfinite(shift), shift, 0.0).reshape(-1, 2)
         alpha = alpha - shift[:, 0]
         rho_out = rho_out - shift[:, 1]
@@ -1444,7 +1450,8 @@ def refine_quads_many(
     ``MIN_CELL_PX_KNOWN`` (the module docstring); the others with the plain step, down to
     ``MIN_CELL_PX``. ``quantisation``, per image, is its JPEG compression
     (``posekit.jpeg.Quantisation``) or None: the corners' covariance then holds the rounding's
-    error, which moves a whole side (:func:`_jpeg_lines`)."""
+    error, which moves a whole side, and tags with cells of ``JPEG_MODEL_CELL_PX`` or more
+    have its expected part taken off their sides (:func:`_jpeg_lines`)."""
     quads_per_image = [np.asarray(c, dtype=np.float64).reshape(-1, 4, 2) for c in corners]
     sizes = [len(q) for q in quads_per_image]
     if sum(sizes) == 0:
@@ -1496,8 +1503,8 @@ def _fit_tags(
 ) -> list[EdgeFit]:
     """The edge fit of tags (T, 4, 2) in the images ``grays[image]`` (``image`` (T,), sorted),
     ``across`` cells from side to side, ``cell_px`` (T,) image pixels a cell along the
-    shortest side, their cells where ``printed`` gives them, their image's JPEG rounding
-    variance (T, 8, 8) where ``jpeg`` gives it."""
+    shortest side, their cells where ``printed`` gives them, their images' JPEG compression
+    where ``jpeg`` gives it (:func:`_jpeg_lines`)."""
     ideal = use_camera.undistort_points(quads) if use_camera is not None else quads
     # Band and blur are chosen in image pixels; the fit runs in ideal ones. ``scale``: ideal
     # pixels per image pixel across each side (1 without distortion; 3 and more at the rim
