@@ -47,7 +47,7 @@ from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
-from scipy.special import ndtr, ndtri
+from scipy.special import log_ndtr, ndtr, ndtri
 
 from posekit.camera import Camera, corners_jacobian
 from posekit.errors import InvalidInputError
@@ -66,6 +66,11 @@ __all__ = [
 _F = np.float32
 Float32Array = npt.NDArray[np.float32]
 _ITERATIONS = 6
+#: Iterations of a side with pixels at its image's limit in a JPEG (:func:`_censored`): past
+#: the limit the model's white has no derivative, and the fit walks along the valley of
+#: white level and edge width for longer (on the ``photo`` renders, 6 iterations left 5 of 46
+#: tags more than 0.001 px from where 60 would, 12 left 1).
+_CENSORED_ITERATIONS = 12
 #: The fit starts from levels measured this far (pixels) from the detector's line, and from
 #: this edge width.
 _LEVEL_CLEARANCE_PX = 1.0
@@ -165,6 +170,8 @@ class _Band(NamedTuple):
     clipped: npt.NDArray[np.int8] | None = None
     #: (P, 2) each pixel's column and row in its image (its JPEG block, :func:`_jpeg_lines`).
     at: npt.NDArray[np.intp] | None = None
+    #: (P, 2) the darkest and brightest values of each pixel's image, where ``clipped`` is.
+    limits: FloatArray | None = None
 
 
 def _band(
@@ -279,19 +286,23 @@ def _band(
     edge = np.broadcast_to(step_edge[:, None], keep.shape)[keep]
     values = np.empty(len(edge))
     clipped = np.zeros(len(edge), dtype=np.int8)
+    limits = np.zeros((len(edge), 2))
     # The segments of one image are consecutive, so are their pixels.
     bounds = np.searchsorted(image[edge], np.arange(len(grays) + 1))
     for i, gray in enumerate(grays):
         part = slice(bounds[i], bounds[i + 1])
         values[part] = gray.reshape(-1)[flat[part]]
-        limits = _CLIPPED_AT.get(gray.dtype)
-        if limits is not None:
-            clipped[part] = (values[part] >= limits[1]).astype(np.int8)
-            clipped[part] -= values[part] <= limits[0]
+        limit = _CLIPPED_AT.get(gray.dtype)
+        if limit is not None:
+            clipped[part] = (values[part] >= limit[1]).astype(np.int8)
+            clipped[part] -= values[part] <= limit[0]
+            limits[part] = limit
     coords, tau = np.stack([x[keep], y[keep]], -1), 2.0 * tau[keep] - 1.0
     neighbours = _neighbour_pairs(keep, step_edge, stride, b_line)
     at = np.stack([column[keep], row[keep]], -1).astype(np.intp)
-    return _Band(coords, values, edge, tau, neighbours, clipped if clipped.any() else None, at)
+    if not clipped.any():
+        return _Band(coords, values, edge, tau, neighbours, None, at)
+    return _Band(coords, values, edge, tau, neighbours, clipped, at, limits)
 
 
 def _neighbour_pairs(
@@ -417,9 +428,13 @@ class _Pixels(NamedTuple):
     #: The edge width at each pixel over the side's ``s`` (the lens's stretch there over its
     #: stretch at the side's middle, :func:`_stretch_model`); None without lens distortion.
     widen: Float32Array | None = None
+    #: The sides with pixels at their image's limit, fitted as censored there
+    #: (:class:`_Censored`); None when no side has any.
+    censored: _Censored | None = None
 
     def take(self, blocks: npt.NDArray[np.bool_]) -> _Pixels:
         near = None if self.near is None else _Neighbours(*(a[blocks] for a in self.near))
+        censored = None if self.censored is None else self.censored.take(blocks)
         return _Pixels(
             self.mask[blocks],
             self.values[blocks],
@@ -429,6 +444,34 @@ class _Pixels(NamedTuple):
             near,
             None if self.clipped is None else self.clipped[blocks],
             None if self.widen is None else self.widen[blocks],
+            censored,
+        )
+
+
+class _Censored(NamedTuple):
+    """Per padded pixel, for the sides with pixels at their image's limit (:func:`_censored`):
+    the spread of the error between the light and the decoded value (grey levels; 0 on the
+    other sides' pixels), the bounds the model is clipped to (the limits in a compressed
+    image, where the sensor clipped the light before JPEG rounded it; -inf and inf in the
+    others, whose noise came before the clip, so that a pixel under the limit measures the
+    model itself), and +1 / -1 at a censored pixel at the bright / dark limit, with that
+    limit. ``blocks`` (n_blocks,): the blocks that hold any of these sides' pixels."""
+
+    sigma: Float32Array
+    lower: Float32Array
+    upper: Float32Array
+    sign: Float32Array
+    limit: Float32Array
+    blocks: npt.NDArray[np.bool_]
+
+    def take(self, blocks: npt.NDArray[np.bool_]) -> _Censored:
+        return _Censored(
+            self.sigma[blocks],
+            self.lower[blocks],
+            self.upper[blocks],
+            self.sign[blocks],
+            self.limit[blocks],
+            self.blocks[blocks],
         )
 
 
@@ -580,6 +623,7 @@ def _evaluate(
         residual -= step * (cdf + px.near.bits * near.cdf_u)
         residual -= pb[:, _C : _C + 1] * px.near.outer * near.cdf_v
     residual *= px.mask
+    model = None if px.censored is None else px.values - residual
     live = None
     if px.clipped is not None:
         # value - model < 0 at the bright clip (> 0 at the dark one): the model is past it.
@@ -587,7 +631,71 @@ def _evaluate(
         live = (~past).astype(np.float32)
         residual *= live
     squares = np.einsum("ij,ij->i", residual, residual, dtype=np.float64)
+    if px.censored is not None and model is not None:
+        live = _censored(residual, live, squares, px.values, model, px.mask, px.censored)
     return _State(residual, z, cdf, np.add.reduceat(squares, first_block, axis=0), near, live)
+
+
+def _censored(
+    residual: Float32Array,
+    live: Float32Array | None,
+    squares: FloatArray,
+    values: Float32Array,
+    model: Float32Array,
+    mask: Float32Array,
+    censored: _Censored,
+) -> Float32Array:
+    """The pixels of the sides with pixels at their image's limit, in place: their
+    residuals, each block's sum of squares (``squares``), and their derivatives' scale
+    (returned as :func:`_evaluate`'s ``live``).
+
+    In a JPEG the decoded value is ``clamp(clip(M) + e)``: ``M`` the model, clipped by the
+    sensor; ``e`` the rounding's error (and the noise), about normal of spread ``sigma``;
+    the clamp the decoder's. In saturated paper ``e`` takes about half the pixels under the
+    limit and clamps the others to it, so the ones under it are not measurements of ``M``
+    (their mean is under the limit): fitted so, a white brighter than the sensor came out
+    darker than the limit and the sides sat 0.1-0.2 px inside the tag (docs/conventions.md,
+    "JPEG"). In an image never compressed the noise came before the clip: the value is
+    ``clip(M + e)``, the same with the model's bounds (``censored.lower``, ``upper``) at
+    infinity. So:
+
+    - a pixel under the limit measures ``clip(M)`` (``M`` in a raw image): its residual is
+      ``value - clip(M)``, with no derivative where ``M`` is past the bounds;
+    - a pixel at the limit says ``clip(M) + e`` reached it: a censored measurement (Tobit's
+      likelihood), whose cost is ``-2 sigma^2 log P(clip(M) + e >= limit)``. Its gradient is
+      that of a residual ``sigma lambda(a)``, ``a = (limit - clip(M)) / sigma``, ``lambda``
+      the inverse Mills ratio, and its curvature ``lambda' = lambda (lambda - a)`` (0.64 to 1
+      over ``a >= 0``, towards 0 as ``M`` passes the limit in a raw image) times an ordinary
+      pixel's: the residual is kept over ``sqrt(lambda')`` and the derivatives under it, so
+      that ``J'r`` and ``J'J`` are the likelihood's. The dark limit is the same way round.
+    """
+    if live is None:
+        live = np.ones_like(residual)
+    rows = np.flatnonzero(censored.blocks)
+    if not len(rows):
+        return live
+    m, on = model[rows], censored.sigma[rows] > 0
+    lower, upper = censored.lower[rows], censored.upper[rows]
+    sensor = np.clip(m, lower, upper)
+    scale = ((m > lower) & (m < upper)).astype(np.float32)
+    was = residual[rows]
+    new = np.where(on, values[rows] - sensor, was) * mask[rows]
+    change = new * new - was * was
+    # The censored pixels, sparse: their Tobit terms.
+    r, c = np.nonzero(censored.sign[rows])
+    sign, sigma = censored.sign[rows][r, c], censored.sigma[rows][r, c]
+    a = sign * (censored.limit[rows][r, c] - sensor[r, c]) / sigma
+    log_tail = log_ndtr(-a)
+    mills = np.exp(-0.5 * a * a - _F(0.5 * np.log(2.0 * np.pi)) - log_tail)
+    root = np.sqrt(np.clip(mills * (mills - a), _F(1e-12), _F(1.0)))
+    new[r, c] = sign * sigma * mills / root
+    # The cost of a censored pixel is its likelihood's, not its pseudo-residual's square.
+    change[r, c] = -2.0 * sigma * sigma * log_tail - was[r, c] ** 2
+    scale[r, c] *= root
+    squares[rows] += change.sum(axis=1, dtype=np.float64)
+    residual[rows] = new
+    live[rows] = np.where(on, scale, live[rows])
+    return live
 
 
 def _jacobian(
@@ -645,14 +753,19 @@ def _gauss_newton(
     px: _Pixels,
     extent: FloatArray,
     free: npt.NDArray[np.bool_] | None = None,
+    longer: npt.NDArray[np.bool_] | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray, Float32Array, Float32Array]:
     """Damped Gauss-Newton (Levenberg-Marquardt) over all edges at once, each edge stopping
     once its line moves less than ``_TOLERANCE_PX`` over its band, whatever the others do:
     an edge's fit does not depend on the edges it is batched with. Converged edges leave the
     arrays. ``free`` (E, 8), where given, says which parameters move; the others keep their
-    start. Returns the parameters (E, 8), cost (E,), normal matrices (E, 8, 8) of all the
+    start. Each edge has ``_ITERATIONS``, those ``longer`` (E,) ``_CENSORED_ITERATIONS``.
+    Returns the parameters (E, 8), cost (E,), normal matrices (E, 8, 8) of all the
     parameters, and the final residuals and z of the padded pixels (blocks, ``_BLOCK``)."""
     n_edges = len(params)
+    cap = np.full(n_edges, _ITERATIONS)
+    if longer is not None:
+        cap[longer] = _CENSORED_ITERATIONS
     owner, blocks, first_block = layout.owner, layout.blocks, layout.first_block
     state = _evaluate(params, owner, first_block, px)
     residual_all, z_all = np.empty_like(state.residual), np.empty_like(state.z)
@@ -668,7 +781,7 @@ def _gauss_newton(
     JtJ_all = np.full((n_edges, _N, _N), np.nan)
     eye = np.eye(_N)
     diagonal = np.arange(_N)
-    for _ in range(_ITERATIONS):
+    for iteration in range(cap.max(initial=0)):
         if done.sum() >= _COMPACT_SHARE * len(done):
             params_all[active], cost_all[active] = params, state.cost
             keep = ~done
@@ -678,6 +791,7 @@ def _gauss_newton(
             block_rows = block_rows[keep_blocks]
             active = active[keep]
             params, lam, extent, done = params[keep], lam[keep], extent[keep], done[keep]
+            cap = cap[keep]
             free = None if free is None else free[keep]
             px, state, J = px.take(keep_blocks), state.take(keep_blocks, keep), J[keep_blocks]
             owner = np.repeat(np.arange(len(active)), blocks[active])
@@ -721,6 +835,7 @@ def _gauss_newton(
         # Converged: the line moves by less than the tolerance over its band (a rejected step
         # of a converged edge is as small, so it counts too).
         done |= (np.abs(step[:, _RHO]) + np.abs(step[:, _ALPHA]) * extent) < _TOLERANCE_PX
+        done |= iteration + 1 >= cap
         if done.all():
             break
     params_all[active], cost_all[active] = params, state.cost
@@ -1016,6 +1131,10 @@ def _jpeg_lines(
         k_tag = block_tag[modelled]
         side = piece_edge[biggest[modelled]] % 4
         model = _quad_blocks(params, origin, k_tag, side, corner[modelled], jpeg.camera)
+        # The encoder saw the light as the sensor clipped it.
+        limits = np.array([_CLIPPED_AT.get(g.dtype, (-np.inf, np.inf)) for g in jpeg.grays])
+        limits = limits[jpeg.image[k_tag]]
+        model = np.clip(model, limits[:, :1, None], limits[:, 1:, None])
         steps = jpeg.steps[jpeg.image[k_tag]]
         coefficients = dct_blocks(model - 128.0)
         expected = np.zeros((len(keys), 64))
@@ -1185,6 +1304,11 @@ def _fit_edges(
         widen = layout.padded(np.clip(per_pixel, 0.5, 2.0))[1]
         widen[mask == 0.0] = 1.0
     px = _Pixels(mask, values, tau, x, y, near, clipped, widen)
+    censored, longer = _censored_pixels(band, jpeg, layout)
+    px = px._replace(censored=censored)
+    clipped_sides = None  # the sides with censored pixels
+    if censored is not None and band.clipped is not None:
+        clipped_sides = np.bincount(band.edge[band.clipped != 0], minlength=n_edges) > 0
     # The band's reach from its mean point, for the stop test.
     extent = np.sqrt(
         np.maximum.reduceat((px.x * px.x + px.y * px.y).max(1), layout.first_block).astype(
@@ -1202,7 +1326,9 @@ def _fit_edges(
         _BLUR_START_PX * scale,
         zero,
     ]
-    params, cost, JtJ, residual, z = _gauss_newton(np.stack(start, -1), layout, px, extent)
+    params, cost, JtJ, residual, z = _gauss_newton(
+        np.stack(start, -1), layout, px, extent, longer=longer
+    )
     # The pixels that measured something: a clipped one mostly did not (its model past the
     # clip, no residual), so the residual variance is over the others.
     measured = layout.counts
@@ -1211,7 +1337,10 @@ def _fit_edges(
     pooled = levels_root = None
     if sides is not None and POOL_LEVELS:
         first_ok = enough & np.isfinite(params).all(1) & np.isfinite(JtJ).all(axis=(1, 2))
-        levels, levels_root, pooled = _pooled_levels(params, JtJ, cost, measured, first_ok, *sides)
+        squares = _measured_squares(cost, residual, layout, band, clipped_sides)
+        levels, levels_root, pooled = _pooled_levels(
+            params, JtJ, squares, measured, first_ok, *sides
+        )
         if pooled.any():
             # Again, each side with its tag's levels held, from where it ended; the other
             # edges keep their first fit (held, then put back, so that an edge's result does
@@ -1221,7 +1350,7 @@ def _fit_edges(
             free = np.zeros_like(params, dtype=bool)
             free[pooled] = True
             free[np.ix_(pooled, _LEVELS)] = False
-            again = _gauss_newton(start_again, layout, px, extent, free)
+            again = _gauss_newton(start_again, layout, px, extent, free, longer)
             blocks = pooled[layout.owner]
             params = np.where(pooled[:, None], again[0], params)
             cost = np.where(pooled, again[1], cost)
@@ -1229,6 +1358,7 @@ def _fit_edges(
             residual = np.where(blocks[:, None], again[3], residual)
             z = np.where(blocks[:, None], again[4], z)
     n = np.stack([np.cos(params[:, _ALPHA]), np.sin(params[:, _ALPHA])], -1)
+    cost = _measured_squares(cost, residual, layout, band, clipped_sides)
     rms = np.sqrt(cost / np.maximum(measured, 1))
     blur = params[:, _S] / scale
     contrast = np.abs(params[:, _B0])
@@ -1238,6 +1368,9 @@ def _fit_edges(
     line_cov, line_shared = _line_covariance(JtJ, cost, measured, n, origin, levels_root, pooled)
     flat = np.abs(z.reshape(-1)[layout.dest]) > _FLAT_Z
     final = residual.reshape(-1)[layout.dest].astype(np.float64)
+    if px.censored is not None and band.clipped is not None:
+        # A censored pixel's residual is its likelihood's gradient, not a measured error.
+        final[(band.clipped != 0) & (px.censored.sigma.reshape(-1)[layout.dest] > 0)] = 0.0
     factor = _correlation_inflation(final, band.edge, band.neighbours, n_edges, flat)
     if jpeg is not None:
         # JPEG's correlation of a plain tag's residuals is its rounding, which _jpeg_lines
@@ -1272,6 +1405,70 @@ def _fit_edges(
         line_shared,
         line_jpeg,
     )
+
+
+def _measured_squares(
+    cost: FloatArray,
+    residual: Float32Array,
+    layout: _Layout,
+    band: _Band,
+    censoring: npt.NDArray[np.bool_] | None,
+) -> FloatArray:
+    """Each edge's sum of squared residuals over its pixels that measured (not at the
+    image's limit), for the residual variance: the fit's ``cost`` but on the sides of
+    ``censoring`` (E,), whose cost also holds their censored pixels' likelihood
+    (:func:`_censored`)."""
+    if censoring is None or band.clipped is None or not censoring.any():
+        return cost
+    final = residual.reshape(-1)[layout.dest].astype(np.float64)
+    kept = band.clipped == 0
+    squares = np.bincount(band.edge[kept], final[kept] ** 2, minlength=len(cost))
+    return np.where(censoring, squares, cost)
+
+
+#: The least spread (grey levels) of the error a clipped side's pixels are given
+#: (:func:`_censored_pixels`).
+MIN_CENSORED_SIGMA = 1.0
+
+
+def _censored_pixels(
+    band: _Band, jpeg: _Jpeg | None, layout: _Layout
+) -> tuple[_Censored | None, npt.NDArray[np.bool_] | None]:
+    """:class:`_Censored` for the sides with a pixel at its image's limit in their band
+    (whose fit then models the decoder's clamp, :func:`_censored`), and which of them are in
+    a compressed image (E,); None and None where there are none.
+
+    The rounding's spread in a block that holds a step is taken from the image's low steps
+    (``jpeg``): the pixel variance of uniform rounding, ``Q^2 / 12`` each, of the
+    coefficients ``u + v <= 4`` (those a step puts off 0), over the block's 64 pixels; at
+    least ``MIN_CENSORED_SIGMA``, which is what a raw image gets. Rough, and the fit barely
+    depends on it: on a saturated tag at quality 50, spreads of 3, 6 and 10 grey levels gave
+    sides within 0.01 px of each other. An image whose compression was not read back (a JPEG
+    of quality 95 or more, its steps too fine to read under the noise) is fitted as raw,
+    though its rounding too takes a saturated white off the limit (docs/conventions.md)."""
+    if band.clipped is None or band.limits is None:
+        return None, None
+    n_edges = len(layout.counts)
+    censoring = np.bincount(band.edge[band.clipped != 0], minlength=n_edges) > 0
+    spread = np.zeros(n_edges)
+    reach = np.full(n_edges, np.inf)
+    if jpeg is not None:
+        u, v = np.indices((8, 8))
+        low = (u + v <= 4) & (u + v > 0)
+        per_image = np.sqrt((jpeg.steps[:, low] ** 2).sum(axis=1) / 12.0 / 64.0)
+        spread = np.repeat(per_image[jpeg.image], 4)
+        reach = np.where(spread > 0, 0.0, reach)
+    on = censoring[band.edge]
+    sigma = np.where(on, np.maximum(spread, MIN_CENSORED_SIGMA)[band.edge], 0.0)
+    low, high = band.limits.T
+    sign = np.where(on, band.clipped, 0).astype(np.float64)
+    limit = np.where(sign > 0, high, low)
+    lower, upper = low - reach[band.edge], high + reach[band.edge]
+    _mask, sigma_px, lower_px, upper_px, sign_px, limit_px = layout.padded(
+        sigma, lower, upper, sign, limit
+    )
+    censored = _Censored(sigma_px, lower_px, upper_px, sign_px, limit_px, censoring[layout.owner])
+    return censored, censoring & (reach == 0.0)
 
 
 #: Image pixels either side of a side's middle where :func:`_stretch_model` measures the

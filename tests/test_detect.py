@@ -687,6 +687,35 @@ def test_a_white_clipped_by_the_sensor_no_longer_pulls_the_sides_inward() -> Non
     assert abs(np.mean(ours)) < 0.02 and np.abs(ours).max() < 0.05
 
 
+def test_a_white_clipped_before_jpeg_no_longer_pulls_the_sides_inward() -> None:
+    """The same paper brighter than the sensor, then JPEG at quality 90, as a camera writes
+    it: the rounding takes about 40 % of the saturated pixels off 255, and fitted as
+    measurements they put the sides 0.10 px inside the tag (0.125 px at worst), as far as
+    the library's. Fitted as the decoder's clamp of what the sensor clipped (Tobit's
+    censored likelihood at 255, ``posekit.refine._censored``), 0.031 px (0.048 at worst)."""
+    from dataclasses import replace
+
+    from data_synth.render import render_scene
+
+    ours, theirs = [], []
+    for k in range(6):
+        tag = tag_spec(tag_id=3, distance=1.6, tilt_deg=(35.0, -20.0), spin_deg=10.0 + 7 * k)
+        spec = SceneSpec(
+            1280, 720, CAMERA, (tag,), seed=k, blur_sigma=0.8, noise_sigma=2.0, jpeg_quality=90
+        )
+        image, (truth,) = render_scene(replace(spec, gain=1.15))  # white 235 x 1.15 = 270
+        saturated = image >= 250
+        assert 0.2 < (image[saturated] < 255).mean() < 0.6  # JPEG took them off the limit
+        (found,) = posekit.detect(image, camera=spec.camera_model(), tag_size=0.16)
+        (library,) = AprilTagBackend(decimate=1.0).detect(image)
+        t = truth.corners
+        out = (t - t.mean(0)) / np.linalg.norm(t - t.mean(0), axis=1, keepdims=True)
+        ours.append(((found.corners - t) * out).sum(1))
+        theirs.append(((library.corners - t) * out).sum(1))
+    assert np.mean(theirs) < -0.08
+    assert abs(np.mean(ours)) < 0.045 and np.abs(ours).max() < 0.07
+
+
 def _tilted_views(tilt_deg: tuple[float, float], distance: float) -> list[float]:
     """RMS corner errors (px) of a 0.06 m tag seen from ``distance`` at ``tilt_deg``, four
     spins and noise seeds (noise 1 grey level, so that what is left is the fit's bias)."""
@@ -834,10 +863,12 @@ def test_a_tags_sides_share_its_levels(
 
 
 def test_the_edge_fit_converges_on_sharpened_photos(monkeypatch: pytest.MonkeyPatch) -> None:
-    """On the `photo` renders (sharp lens, sharpening halos, JPEG) the fit's 6 iterations
-    leave a tag's corners where 60 would: within 0.001 px for all but 1 of 46 refined tags.
-    Before the edge width's step was bounded and C's damping floored, 26 of 44 were not (up to
-    0.2 px off): their first steps were rejected (``_S_SHRINK``, ``_C_DAMPING``)."""
+    """On the `photo` renders (sharp lens, sharpening halos, JPEG) the fit's iterations (6, and
+    12 for a side with pixels at 255, ``_CENSORED_ITERATIONS``) leave a tag's corners where 60
+    would: within 0.001 px for all but 1 of 46 refined tags. Before the edge width's step was
+    bounded and C's damping floored, 26 of 44 were not (up to 0.2 px off): their first steps
+    were rejected (``_S_SHRINK``, ``_C_DAMPING``). With the decoder's clamp modelled and 6
+    iterations for all, 5 were not (up to 0.13 px)."""
     import posekit.refine
     from data_synth.dataset import dataset_specs
     from data_synth.evaluate import detector_for
@@ -848,12 +879,14 @@ def test_the_edge_fit_converges_on_sharpened_photos(monkeypatch: pytest.MonkeyPa
         image, truths = render_scene(spec)
         detector = detector_for(truths, spec.camera_model())
         corners = {}
-        for iterations in (6, 60):
-            monkeypatch.setattr(posekit.refine, "_ITERATIONS", iterations)
+        for iterations in (None, 60):
+            if iterations is not None:
+                monkeypatch.setattr(posekit.refine, "_ITERATIONS", iterations)
+                monkeypatch.setattr(posekit.refine, "_CENSORED_ITERATIONS", iterations)
             corners[iterations] = {d.id: d.corners for d in detector.detect(image) if d.refined}
         changes += [
-            float(np.abs(corners[6][i] - corners[60][i]).max())
-            for i in corners[6].keys() & corners[60].keys()
+            float(np.abs(corners[None][i] - corners[60][i]).max())
+            for i in corners[None].keys() & corners[60].keys()
         ]
     assert len(changes) >= 40
     assert np.mean(np.array(changes) > 1e-3) < 0.1, sorted(changes)[-5:]
