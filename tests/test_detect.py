@@ -10,6 +10,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 import pytest
 
 import posekit
@@ -662,27 +663,48 @@ def test_white_data_cells_no_longer_pull_small_tags_sides_inward(far_views: dict
     assert abs(np.mean(outward)) < 0.007
 
 
-def test_a_white_clipped_by_the_sensor_no_longer_pulls_the_sides_inward() -> None:
-    """Paper brighter than the sensor's 255: the white side of each step is cut flat, and a
-    step fitted to it as it is (the library's line fit, and posekit's before) shrinks the
-    tag by about 0.1 px (measured 0.096 px, the library 0.101). posekit's fit clips its model
-    where the pixels are clipped (0.009 px)."""
+def _saturated_views(
+    jpeg_quality: int | None,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], list[npt.NDArray[np.uint8]]]:
+    """Outward corner errors (px, 6 views x 4 corners) of posekit's and the library's corners
+    of a tag on paper brighter than the sensor (white 235 x 1.15 = 270 before the clip at
+    255), the images JPEG-compressed at ``jpeg_quality`` (None: raw), and the images."""
     from dataclasses import replace
 
     from data_synth.render import render_scene
 
-    ours, theirs = [], []
+    ours, theirs, images = [], [], []
     for k in range(6):
         tag = tag_spec(tag_id=3, distance=1.6, tilt_deg=(35.0, -20.0), spin_deg=10.0 + 7 * k)
-        spec = SceneSpec(1280, 720, CAMERA, (tag,), seed=k, blur_sigma=0.8, noise_sigma=2.0)
-        image, (truth,) = render_scene(replace(spec, gain=1.15))  # white 235 x 1.15 = 270
-        assert (image == 255).sum() > 2000  # the white cells and the quiet zone
+        spec = SceneSpec(
+            1280,
+            720,
+            CAMERA,
+            (tag,),
+            seed=k,
+            blur_sigma=0.8,
+            noise_sigma=2.0,
+            jpeg_quality=jpeg_quality,
+        )
+        image, (truth,) = render_scene(replace(spec, gain=1.15))
         (found,) = posekit.detect(image, camera=spec.camera_model(), tag_size=0.16)
         (library,) = AprilTagBackend(decimate=1.0).detect(image)
         t = truth.corners
         out = (t - t.mean(0)) / np.linalg.norm(t - t.mean(0), axis=1, keepdims=True)
         ours.append(((found.corners - t) * out).sum(1))
         theirs.append(((library.corners - t) * out).sum(1))
+        images.append(image)
+    return np.array(ours), np.array(theirs), images
+
+
+def test_a_white_clipped_by_the_sensor_no_longer_pulls_the_sides_inward() -> None:
+    """Paper brighter than the sensor's 255: the white side of each step is cut flat, and a
+    step fitted to it as it is (the library's line fit, and posekit's before) shrinks the
+    tag by about 0.1 px (measured 0.096 px, the library 0.101). posekit's fit takes a pixel
+    at 255 as a censored measurement (0.007 px; 0.009 when it only dropped those whose model
+    was past 255)."""
+    ours, theirs, images = _saturated_views(None)
+    assert all((image == 255).sum() > 2000 for image in images)  # the white cells, quiet zone
     assert np.mean(theirs) < -0.07  # the clipped white moves the library's sides inward
     assert abs(np.mean(ours)) < 0.02 and np.abs(ours).max() < 0.05
 
@@ -693,25 +715,9 @@ def test_a_white_clipped_before_jpeg_no_longer_pulls_the_sides_inward() -> None:
     measurements they put the sides 0.10 px inside the tag (0.125 px at worst), as far as
     the library's. Fitted as the decoder's clamp of what the sensor clipped (Tobit's
     censored likelihood at 255, ``posekit.refine._censored``), 0.031 px (0.048 at worst)."""
-    from dataclasses import replace
-
-    from data_synth.render import render_scene
-
-    ours, theirs = [], []
-    for k in range(6):
-        tag = tag_spec(tag_id=3, distance=1.6, tilt_deg=(35.0, -20.0), spin_deg=10.0 + 7 * k)
-        spec = SceneSpec(
-            1280, 720, CAMERA, (tag,), seed=k, blur_sigma=0.8, noise_sigma=2.0, jpeg_quality=90
-        )
-        image, (truth,) = render_scene(replace(spec, gain=1.15))  # white 235 x 1.15 = 270
-        saturated = image >= 250
-        assert 0.2 < (image[saturated] < 255).mean() < 0.6  # JPEG took them off the limit
-        (found,) = posekit.detect(image, camera=spec.camera_model(), tag_size=0.16)
-        (library,) = AprilTagBackend(decimate=1.0).detect(image)
-        t = truth.corners
-        out = (t - t.mean(0)) / np.linalg.norm(t - t.mean(0), axis=1, keepdims=True)
-        ours.append(((found.corners - t) * out).sum(1))
-        theirs.append(((library.corners - t) * out).sum(1))
+    ours, theirs, images = _saturated_views(90)
+    for image in images:  # JPEG took the saturated pixels off the limit
+        assert 0.2 < (image[image >= 250] < 255).mean() < 0.6
     assert np.mean(theirs) < -0.08
     assert abs(np.mean(ours)) < 0.045 and np.abs(ours).max() < 0.07
 
