@@ -30,10 +30,10 @@ obtuse corners (``ACUTE_COS``) it keeps as far from the neighbouring side's line
 neighbours' steps are modelled for cells under ``MODEL_CELL_PX``; above it they lie past
 the band.
 With lens distortion the pixel coordinates are undistorted first, so the sides are straight
-where they are fitted. A pixel at its image's limit (0 or 255 in 8 bits) is
-clipped, not measured: where the model is past the limit it has no residual, so a white
-brighter than the sensor does not flatten the step and move the line. All sides of all tags
-in an image are fitted together, vectorised.
+where they are fitted. A pixel at its image's limit (0 or 255 in 8 bits) is censored, not
+measured (Tobit's likelihood; in a JPEG, of the light the sensor clipped plus the
+rounding), so a white brighter than the sensor does not flatten the step and move the
+line. All sides of all tags in an image are fitted together, vectorised.
 
 Everything is in OpenCV's pixel convention (``docs/conventions.md``).
 """
@@ -423,8 +423,6 @@ class _Pixels(NamedTuple):
     #: The steps the tags' own cells put in the bands; None when no tag in the fit has them
     #: modelled (the plain step, at the plain step's cost).
     near: _Neighbours | None
-    #: +1 / -1 / 0 per pixel (``_Band.clipped``) as float32; None when no pixel is clipped.
-    clipped: Float32Array | None = None
     #: The edge width at each pixel over the side's ``s`` (the lens's stretch there over its
     #: stretch at the side's middle, :func:`_stretch_model`); None without lens distortion.
     widen: Float32Array | None = None
@@ -442,7 +440,6 @@ class _Pixels(NamedTuple):
             self.x[blocks],
             self.y[blocks],
             near,
-            None if self.clipped is None else self.clipped[blocks],
             None if self.widen is None else self.widen[blocks],
             censored,
         )
@@ -506,8 +503,8 @@ class _State(NamedTuple):
     cdf: Float32Array
     cost: FloatArray
     near: _NearState | None
-    #: 0 where a clipped pixel's model is past the clip (no residual, no derivative), else 1;
-    #: None when no pixel is clipped.
+    #: The scale of each pixel's derivatives on the sides with censored pixels (0 where the
+    #: model is past its bounds; :func:`_censored`), else 1; None when no side has any.
     live: Float32Array | None = None
 
     def take(self, blocks: npt.NDArray[np.bool_], edges: npt.NDArray[np.bool_]) -> _State:
@@ -599,10 +596,11 @@ def _evaluate(
     depth / s`` (the step back to white where the data cell inside the border is white, ``w``
     = ``bits``) and ``v = z - reach / s`` (the quiet zone's outer edge, where ``outer``).
 
-    A pixel at its image's brightest value is only known to be at least that bright: where
-    the model is brighter still, the pixel has no residual (and, darkest, the same way
-    round). The model is clipped as the sensor clipped the light, so a saturated white side
-    does not flatten the step and move the line."""
+    A pixel at its image's brightest value is only known to be at least that bright (and,
+    darkest, the same way round): on the sides that have such pixels they are censored
+    measurements, and in a JPEG the model is clipped as the sensor clipped the light
+    (:func:`_censored`), so a saturated white side does not flatten the step and move the
+    line."""
     pb = params[owner].astype(np.float32)
     s = np.maximum(pb[:, _S : _S + 1], _F(1e-3))
     if px.widen is not None:
@@ -624,21 +622,15 @@ def _evaluate(
         residual -= pb[:, _C : _C + 1] * px.near.outer * near.cdf_v
     residual *= px.mask
     model = None if px.censored is None else px.values - residual
-    live = None
-    if px.clipped is not None:
-        # value - model < 0 at the bright clip (> 0 at the dark one): the model is past it.
-        past = px.clipped * residual < 0
-        live = (~past).astype(np.float32)
-        residual *= live
     squares = np.einsum("ij,ij->i", residual, residual, dtype=np.float64)
+    live = None
     if px.censored is not None and model is not None:
-        live = _censored(residual, live, squares, px.values, model, px.mask, px.censored)
+        live = _censored(residual, squares, px.values, model, px.mask, px.censored)
     return _State(residual, z, cdf, np.add.reduceat(squares, first_block, axis=0), near, live)
 
 
 def _censored(
     residual: Float32Array,
-    live: Float32Array | None,
     squares: FloatArray,
     values: Float32Array,
     model: Float32Array,
@@ -669,8 +661,7 @@ def _censored(
       pixel's: the residual is kept over ``sqrt(lambda')`` and the derivatives under it, so
       that ``J'r`` and ``J'J`` are the likelihood's. The dark limit is the same way round.
     """
-    if live is None:
-        live = np.ones_like(residual)
+    live = np.ones_like(residual)
     rows = np.flatnonzero(censored.blocks)
     if not len(rows):
         return live
@@ -694,7 +685,7 @@ def _censored(
     scale[r, c] *= root
     squares[rows] += change.sum(axis=1, dtype=np.float64)
     residual[rows] = new
-    live[rows] = np.where(on, scale, live[rows])
+    live[rows] = np.where(on, scale, _F(1.0))
     return live
 
 
@@ -740,8 +731,8 @@ def _jacobian(
     if px.widen is not None:
         J[:, _S] *= px.widen
     if state.live is not None:
-        # Clipped pixels whose model is past the clip do not move with the parameters; the
-        # constant rows (A0, A1) are set again each time for that.
+        # Censored sides' pixels move with the parameters by their scale (0 where the model
+        # is past its bounds); the constant rows (A0, A1) are set again each time for that.
         J[:, _A0] = px.mask
         J[:, _A1] = px.tau
         J *= state.live[:, None, :]
@@ -1297,13 +1288,12 @@ def _fit_edges(
         _mask, bits, depth, outer, reach = layout.padded(*steps)
         near = _Neighbours(bits, depth, outer, reach)
     mask, values, tau, x, y = layout.padded(band.values, band.tau, rel_x, rel_y)
-    clipped = None if band.clipped is None else layout.padded(band.clipped.astype(np.float64))[1]
     widen = None
     if stretch is not None:
         per_pixel = 1.0 + stretch[band.edge, 0] * band.tau + stretch[band.edge, 1] * signed
         widen = layout.padded(np.clip(per_pixel, 0.5, 2.0))[1]
         widen[mask == 0.0] = 1.0
-    px = _Pixels(mask, values, tau, x, y, near, clipped, widen)
+    px = _Pixels(mask, values, tau, x, y, near, widen)
     censored, longer = _censored_pixels(band, jpeg, layout)
     px = px._replace(censored=censored)
     clipped_sides = None  # the sides with censored pixels
@@ -1329,8 +1319,8 @@ def _fit_edges(
     params, cost, JtJ, residual, z = _gauss_newton(
         np.stack(start, -1), layout, px, extent, longer=longer
     )
-    # The pixels that measured something: a clipped one mostly did not (its model past the
-    # clip, no residual), so the residual variance is over the others.
+    # The pixels that measured something: a clipped one is censored (a likelihood, not a
+    # residual), so the residual variance is over the others.
     measured = layout.counts
     if band.clipped is not None:
         measured = measured - np.bincount(band.edge[band.clipped != 0], minlength=n_edges)
