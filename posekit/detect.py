@@ -295,27 +295,13 @@ class Detector:
         """
         batch = [list(f.detections) for f in found]
         if self.refine and any(batch):
-            # One lens for the fit: only a given camera has distortion (fov cameras have none).
-            fits = refine_quads_many(
-                [f.gray for f in found],
-                [np.array([d.corners for d in ds]).reshape(-1, 4, 2) for ds in batch],
-                [[self._families[d.family].width_at_border for d in ds] for ds in batch],
-                self.camera,
-                cells=[[self._printed(d.family, d.id) for d in ds] for ds in batch],
-                quantisation=[
-                    Quantisation.from_image(f.gray) if ds else None
-                    for f, ds in zip(found, batch, strict=True)
-                ],
-            )
-            batch = [
-                [
-                    d.with_corners(fit.corners, refined=True, covariance=fit.covariance)
-                    if fit.ok
-                    else d
-                    for d, fit in zip(ds, image_fits, strict=True)
-                ]
-                for ds, image_fits in zip(batch, fits, strict=True)
+            quantisation = [
+                Quantisation.from_image(f.gray) if ds else None
+                for f, ds in zip(found, batch, strict=True)
             ]
+            batch = self._refined(batch, found, quantisation)
+            if isinstance(self._backend, AprilTagBackend) and self._backend.decimate != 1.0:
+                batch = self._declined_again(batch, found)
             camera = self.camera
             if self.backend_name == "apriltag" and camera is not None and camera.has_distortion:
                 batch = [_straightened(ds, camera) for ds in batch]
@@ -324,6 +310,53 @@ class Detector:
                     self._template_fitted(ds, f.gray) for ds, f in zip(batch, found, strict=True)
                 ]
         return [self._posed(ds, f.camera) for ds, f in zip(batch, found, strict=True)]
+
+    def _refined(
+        self,
+        batch: list[list[Detection]],
+        found: Sequence[Found],
+        quantisation: Sequence[Quantisation | None],
+    ) -> list[list[Detection]]:
+        """The edge fit of all images' tags in one batch: each tag with the fit's corners
+        where it took them, else as it was."""
+        # One lens for the fit: only a given camera has distortion (fov cameras have none).
+        fits = refine_quads_many(
+            [f.gray for f in found],
+            [np.array([d.corners for d in ds]).reshape(-1, 4, 2) for ds in batch],
+            [[self._families[d.family].width_at_border for d in ds] for ds in batch],
+            self.camera,
+            cells=[[self._printed(d.family, d.id) for d in ds] for ds in batch],
+            quantisation=quantisation,
+        )
+        return [
+            [
+                d.with_corners(fit.corners, refined=True, covariance=fit.covariance)
+                if fit.ok
+                else d
+                for d, fit in zip(ds, image_fits, strict=True)
+            ]
+            for ds, image_fits in zip(batch, fits, strict=True)
+        ]
+
+    def _declined_again(
+        self, batch: list[list[Detection]], found: Sequence[Found]
+    ) -> list[list[Detection]]:
+        """The tags the edge fit declined, with their corners from the library at decimation
+        1 in a crop around their quads (``AprilTagBackend.detect_at_full_resolution``): the
+        decimated image's quad of a small tag can be a pixel or more off, and those are the
+        corners a declined tag keeps. On the declined tags of 100 renders a preset (seed 1),
+        the largest corner error's median went 0.29 -> 0.13 px on ``photo``, 0.42 -> 0.34
+        on ``small`` and 0.29 -> 0.28 on ``far``, and rotation errors over 10 degrees 18 ->
+        11, 15 -> 12 and 14 -> 8 (docs/conventions.md, "Declined tags")."""
+        assert isinstance(self._backend, AprilTagBackend)
+        out = []
+        for ds, f in zip(batch, found, strict=True):
+            kept = []
+            for d in ds:
+                again = None if d.refined else self._backend.detect_at_full_resolution(f.gray, d)
+                kept.append(d if again is None else d.with_corners(again.corners, refined=False))
+            out.append(kept)
+        return out
 
     def _template_fitted(self, detections: list[Detection], gray: GrayImage) -> list[Detection]:
         """Small tags' corners from their whole printed image (``posekit.template``), where

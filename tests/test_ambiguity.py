@@ -40,8 +40,8 @@ def matches(preset: str, scenes: int) -> list:
 
 
 def test_every_flipped_pose_is_flagged_and_sound_poses_rarely() -> None:
-    flipped = [m for preset in ("far", "small", "fronto") for m in matches(preset, 16) if m.flipped]
-    assert len(flipped) >= 5  # the presets do produce flips (7 in these scenes)
+    flipped = [m for preset in ("far", "small", "fronto") for m in matches(preset, 24) if m.flipped]
+    assert len(flipped) >= 5  # the presets do produce flips (9 in these scenes; 4 in 16)
     assert all(pose_of(m.detection).ambiguous for m in flipped)
     standard = matches("standard", 16)
     share = np.mean([pose_of(m.detection).ambiguous for m in standard])

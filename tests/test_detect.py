@@ -740,6 +740,25 @@ def _tilted_views(tilt_deg: tuple[float, float], distance: float) -> list[float]
     return errors
 
 
+def test_a_declined_small_tag_keeps_the_librarys_full_resolution_corners() -> None:
+    """A 0.06 m tag at 2.2 m (23 px sides, 2.9 px cells): the library's quad at decimation 2
+    puts one corner 1.8 px from the truth, and the edge fit declines that start, so posekit
+    returned it. It now takes that tag's corners from the library at decimation 1 in a
+    crop around the quad (0.2 px), and still says the edge fit did not refine them."""
+    from data_synth.render import render_scene
+
+    tag = tag_spec(tag_id=3, size=0.06, distance=2.2, tilt_deg=(35.0, -20.0), spin_deg=38.0)
+    spec = SceneSpec(1280, 720, CAMERA, (tag,), seed=4, blur_sigma=0.8, noise_sigma=2.0)
+    image, (truth,) = render_scene(spec)
+    (decimated,) = AprilTagBackend(decimate=2.0).detect(image)
+    assert np.linalg.norm(decimated.corners - truth.corners, axis=1).max() > 1.0
+    (found,) = posekit.detect(image, camera=spec.camera_model(), tag_size=0.06)
+    assert not found.refined
+    assert np.linalg.norm(found.corners - truth.corners, axis=1).max() < 0.4
+    (library,) = AprilTagBackend(decimate=1.0).detect(image)  # the crop's are the image's
+    np.testing.assert_allclose(found.corners, library.corners, atol=0.01)
+
+
 def test_a_tilted_tags_band_stays_clear_of_its_foreshortened_border() -> None:
     """Tilted 50 and 40 degrees at 1.4 m, the tag's shortest side has 3.7 px cells, but
     across its long sides the border is 2.8 px deep at the far end: a band as wide as the

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import threading
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -37,6 +38,9 @@ _TO_POSEKIT_ORDER = [3, 2, 1, 0]
 MIN_SIDE_PX = 8
 #: The largest Hamming distance the library corrects (its decode table grows with it).
 MAX_HAMMING = 3
+#: Pixels of margin beyond a quarter of a tag's size (its quiet zone and as much again)
+#: around its quad, for :meth:`AprilTagBackend.detect_at_full_resolution`'s crop.
+_CROP_MARGIN_PX = 4.0
 
 
 class AprilTagBackend:
@@ -134,6 +138,46 @@ class AprilTagBackend:
         if self._full is None:
             self._full = self._build(1.0)
         return self._full
+
+    def detect_at_full_resolution(self, gray: GrayImage, detection: Detection) -> Detection | None:
+        """One tag found at the backend's decimation, found again by the library at
+        decimation 1 in a crop around its quad; None where the backend does not decimate or
+        the crop does not hold that tag.
+
+        The library fits a decimated image's quad at that resolution, and a small tag's can
+        be a pixel or more off: on 0.06 m tags at 2.2 m (2.9 px cells) one corner came out
+        2.5 px from the truth at decimation 2, 0.2 px at decimation 1. The edge fit declines
+        such a start, and a declined tag keeps the library's corners, so they are taken at
+        decimation 1 (``Detector.refine_and_pose``).
+        """
+        if self.decimate == 1.0 or detection.family not in self._library_names:
+            return None
+        height, width = gray.shape[:2]
+        low, high = detection.corners.min(axis=0), detection.corners.max(axis=0)
+        pad = 0.25 * float(np.max(high - low)) + _CROP_MARGIN_PX
+        # The crop starts on the library's 4-pixel threshold tiles, as the whole image's do.
+        x0, y0 = (np.maximum(np.floor(low - pad), 0) // 4 * 4).astype(int)
+        x1 = int(min(np.ceil(high[0] + pad), width))
+        y1 = int(min(np.ceil(high[1] + pad), height))
+        if min(x1 - x0, y1 - y0) < MIN_SIDE_PX:
+            return None
+        crop = np.ascontiguousarray(gray[y0:y1, x0:x1])
+        if self._full is None:
+            self._full = self._build(1.0)
+        detector = dict(self._full)[detection.family]
+        with self._lock:
+            found = detector.detect(crop)
+        offset = np.array([x0, y0], dtype=np.float64)
+        floor = self.acceptance[detection.family][1]
+        reach = 0.25 * float(np.max(high - low))
+        for det in found:
+            if int(det["id"]) != detection.id or det["margin"] < floor:
+                continue
+            again = from_library(det, detection.family)
+            corners = again.corners + offset
+            if np.linalg.norm(quad_center(corners) - detection.center) <= reach:
+                return replace(again, corners=corners, center=quad_center(corners))
+        return None
 
     def detect(self, gray: GrayImage) -> list[Detection]:
         results: list[Detection] = []
