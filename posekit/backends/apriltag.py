@@ -38,6 +38,10 @@ _TO_POSEKIT_ORDER = [3, 2, 1, 0]
 MIN_SIDE_PX = 8
 #: The largest Hamming distance the library corrects (its decode table grows with it).
 MAX_HAMMING = 3
+#: The largest tag (pixels across its quad's bounding box) that
+#: :meth:`AprilTagBackend.detect_at_full_resolution` finds again: the decimated quads of
+#: small tags are the ones a pixel off, and a larger crop costs the library more.
+REDETECT_MAX_PX = 64.0
 #: Pixels of margin beyond a quarter of a tag's size (its quiet zone and as much again)
 #: around its quad, for :meth:`AprilTagBackend.detect_at_full_resolution`'s crop.
 _CROP_MARGIN_PX = 4.0
@@ -154,6 +158,8 @@ class AprilTagBackend:
             return None
         height, width = gray.shape[:2]
         low, high = detection.corners.min(axis=0), detection.corners.max(axis=0)
+        if np.max(high - low) > REDETECT_MAX_PX:
+            return None  # a large tag's decimated quad is good; its crop would cost much
         pad = 0.25 * float(np.max(high - low)) + _CROP_MARGIN_PX
         # The crop starts on the library's 4-pixel threshold tiles, as the whole image's do.
         x0, y0 = (np.maximum(np.floor(low - pad), 0) // 4 * 4).astype(int)
