@@ -168,10 +168,14 @@ class AprilTagBackend:
         if min(x1 - x0, y1 - y0) < MIN_SIDE_PX:
             return None
         crop = np.ascontiguousarray(gray[y0:y1, x0:x1])
-        if self._full is None:
-            self._full = self._build(1.0)
-        detector = dict(self._full)[detection.family]
-        with self._lock:
+        library_name = self._library_names[detection.family]
+        assert library_name is not None  # checked when the backend was made
+        detector, lock = _full_resolution_detector(
+            library_name,
+            self.acceptance[detection.family][0],
+            self._settings,
+        )
+        with lock:
             found = detector.detect(crop)
         offset = np.array([x0, y0], dtype=np.float64)
         floor = self.acceptance[detection.family][1]
@@ -196,6 +200,33 @@ class AprilTagBackend:
                     continue  # a ghost: noise decodes with a small margin
                 results.append(from_library(det, name))
         return results
+
+
+#: The decimation-1 library detectors of :meth:`AprilTagBackend.detect_at_full_resolution`,
+#: one per family and settings for the process, each with its own lock (the C detector
+#: keeps per-call state): building one takes 49 ms for tag36h11 (its decode table), and
+#: ``posekit.detect`` makes a backend a call.
+_FULL_RESOLUTION: dict[
+    tuple[str, int, tuple[tuple[str, Any], ...]], tuple[Any, threading.Lock]
+] = {}
+_FULL_RESOLUTION_LOCK = threading.Lock()
+
+
+def _full_resolution_detector(
+    library_name: str, max_hamming: int, settings: dict[str, Any]
+) -> tuple[Any, threading.Lock]:
+    """The process's decimation-1 detector for these settings, and its lock."""
+    key = (library_name, max_hamming, tuple(sorted(settings.items())))
+    with _FULL_RESOLUTION_LOCK:
+        entry = _FULL_RESOLUTION.get(key)
+        if entry is None:
+            import apriltag
+
+            detector = apriltag.apriltag(
+                library_name, decimate=1.0, maxhamming=max_hamming, **settings
+            )
+            entry = _FULL_RESOLUTION[key] = (detector, threading.Lock())
+    return entry
 
 
 def from_library(det: dict[str, Any], family: str) -> Detection:
