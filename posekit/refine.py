@@ -1294,11 +1294,8 @@ def _fit_edges(
         widen = layout.padded(np.clip(per_pixel, 0.5, 2.0))[1]
         widen[mask == 0.0] = 1.0
     px = _Pixels(mask, values, tau, x, y, near, widen)
-    censored, longer = _censored_pixels(band, jpeg, layout)
+    censored, clipped_sides, longer = _censored_pixels(band, jpeg, layout)
     px = px._replace(censored=censored)
-    clipped_sides = None  # the sides with censored pixels
-    if censored is not None and band.clipped is not None:
-        clipped_sides = np.bincount(band.edge[band.clipped != 0], minlength=n_edges) > 0
     # The band's reach from its mean point, for the stop test.
     extent = np.sqrt(
         np.maximum.reduceat((px.x * px.x + px.y * px.y).max(1), layout.first_block).astype(
@@ -1423,10 +1420,11 @@ MIN_CENSORED_SIGMA = 1.0
 
 def _censored_pixels(
     band: _Band, jpeg: _Jpeg | None, layout: _Layout
-) -> tuple[_Censored | None, npt.NDArray[np.bool_] | None]:
+) -> tuple[_Censored | None, npt.NDArray[np.bool_] | None, npt.NDArray[np.bool_] | None]:
     """:class:`_Censored` for the sides with a pixel at its image's limit in their band
-    (whose fit then models the decoder's clamp, :func:`_censored`), and which of them are in
-    a compressed image (E,); None and None where there are none.
+    (whose fit then models the decoder's clamp, :func:`_censored`), which sides those are
+    (E,), and which of them are in a compressed image (E,); None three times where there
+    are none.
 
     The rounding's spread in a block that holds a step is taken from the image's low steps
     (``jpeg``): the pixel variance of uniform rounding, ``Q^2 / 12`` each, of the
@@ -1437,7 +1435,7 @@ def _censored_pixels(
     of quality 95 or more, its steps too fine to read under the noise) is fitted as raw,
     though its rounding too takes a saturated white off the limit (docs/conventions.md)."""
     if band.clipped is None or band.limits is None:
-        return None, None
+        return None, None, None
     n_edges = len(layout.counts)
     censoring = np.bincount(band.edge[band.clipped != 0], minlength=n_edges) > 0
     spread = np.zeros(n_edges)
@@ -1458,7 +1456,7 @@ def _censored_pixels(
         sigma, lower, upper, sign, limit
     )
     censored = _Censored(sigma_px, lower_px, upper_px, sign_px, limit_px, censoring[layout.owner])
-    return censored, censoring & (reach == 0.0)
+    return censored, censoring, censoring & (reach == 0.0)
 
 
 #: Image pixels either side of a side's middle where :func:`_stretch_model` measures the
