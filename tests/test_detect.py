@@ -283,6 +283,41 @@ def test_one_detector_from_several_threads() -> None:
             np.testing.assert_array_equal(got[0], want[0])
 
 
+def test_library_detectors_are_built_once_a_process_and_lent_one_thread_at_a_time(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """posekit.detect makes a backend a call, and building tag36h11's detector takes about
+    50 ms: a second backend of the same settings builds none, and threads that detect at
+    once each borrow their own."""
+    import apriltag
+
+    from posekit.backends.apriltag import AprilTagBackend
+
+    built: list[object] = []
+    library = apriltag.apriltag
+
+    def counting(*args: object, **kwargs: object) -> object:
+        built.append(library(*args, **kwargs))
+        return built[-1]
+
+    monkeypatch.setattr(apriltag, "apriltag", counting)
+    blur = 0.0123  # settings no other test uses, so their detectors are this test's
+    first = AprilTagBackend(blur=blur)
+    assert len(built) == 1
+    second = AprilTagBackend(blur=blur)
+    assert len(built) == 1
+    assert len(AprilTagBackend(blur=blur, decimate=1.0)._pools) == 1 and len(built) == 2
+
+    (pool,) = first._pools.values()
+    assert second._pools["tag36h11"] is pool
+    with pool.borrow() as a, pool.borrow() as b:
+        assert a is not b  # the second caller got a new one
+    assert len(built) == 3
+    with pool.borrow() as c:
+        assert c in (a, b)  # and both are lent again
+    assert len(built) == 3
+
+
 def test_pnp_agreement_on_many_rendered_tags_both_backends() -> None:
     from data_synth.presets import make_scenes
     from data_synth.render import render_scene

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import math
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import replace
 from typing import Any
 
@@ -109,39 +110,32 @@ class AprilTagBackend:
             "blur": blur,
             "refine_edges": bool(refine_edges),
         }
-        self._detectors = self._build(decimate)
-        self._full: list[tuple[str, Any]] | None = None  # decimation 1, for small images
-        # The C detector keeps per-call state: one call at a time per detector object.
-        self._lock = threading.Lock()
+        self._pools = self._pools_at(decimate)
+        for pool in self._pools.values():
+            with pool.borrow():
+                pass  # builds one now: a setting the library refuses fails here
 
-    def _build(self, decimate: float) -> list[tuple[str, Any]]:
-        import apriltag  # the C extension loads libapriltag.so.3; see docs/conventions.md
-
-        detectors = []
+    def _pools_at(self, decimate: float) -> dict[str, _DetectorPool]:
+        """Per family, the process's pool of library detectors at ``decimate`` for this
+        backend's settings."""
+        pools = {}
         for name in self.families:
-            try:
-                detector = apriltag.apriltag(
-                    self._library_names[name],
-                    decimate=decimate,
-                    maxhamming=self.acceptance[name][0],
-                    **self._settings,
-                )
-            except (RuntimeError, ValueError) as exc:
-                raise InvalidInputError(f"AprilTag detector for {name!r} refused: {exc}") from exc
-            detectors.append((name, detector))
-        return detectors
+            library_name = self._library_names[name]
+            assert library_name is not None  # checked in __init__
+            pools[name] = _detector_pool(
+                library_name, decimate, self.acceptance[name][0], self._settings
+            )
+        return pools
 
-    def _detectors_for(self, gray: GrayImage) -> list[tuple[str, Any]]:
+    def _pools_for(self, gray: GrayImage) -> dict[str, _DetectorPool]:
         """The detectors to run on an image: an image too small to decimate safely is
         searched at full resolution; one too small to hold a tag is not searched."""
         side = min(gray.shape[:2])
         if side < MIN_SIDE_PX:
-            return []
+            return {}
         if side // self.decimate >= MIN_SIDE_PX:
-            return self._detectors
-        if self._full is None:
-            self._full = self._build(1.0)
-        return self._full
+            return self._pools
+        return self._pools_at(1.0)
 
     def detect_at_full_resolution(self, gray: GrayImage, detection: Detection) -> Detection | None:
         """One tag found at the backend's decimation, found again by the library at
@@ -168,14 +162,7 @@ class AprilTagBackend:
         if min(x1 - x0, y1 - y0) < MIN_SIDE_PX:
             return None
         crop = np.ascontiguousarray(gray[y0:y1, x0:x1])
-        library_name = self._library_names[detection.family]
-        assert library_name is not None  # checked when the backend was made
-        detector, lock = _full_resolution_detector(
-            library_name,
-            self.acceptance[detection.family][0],
-            self._settings,
-        )
-        with lock:
+        with self._pools_at(1.0)[detection.family].borrow() as detector:
             found = detector.detect(crop)
         offset = np.array([x0, y0], dtype=np.float64)
         floor = self.acceptance[detection.family][1]
@@ -191,8 +178,10 @@ class AprilTagBackend:
 
     def detect(self, gray: GrayImage) -> list[Detection]:
         results: list[Detection] = []
-        with self._lock:
-            raw = [(name, detector.detect(gray)) for name, detector in self._detectors_for(gray)]
+        raw = []
+        for name, pool in self._pools_for(gray).items():
+            with pool.borrow() as detector:
+                raw.append((name, detector.detect(gray)))
         for name, detections in raw:
             floor = self.acceptance[name][1]
             for det in detections:
@@ -202,31 +191,62 @@ class AprilTagBackend:
         return results
 
 
-#: The decimation-1 library detectors of :meth:`AprilTagBackend.detect_at_full_resolution`,
-#: one per family and settings for the process, each with its own lock (the C detector
-#: keeps per-call state): building one takes 49 ms for tag36h11 (its decode table), and
-#: ``posekit.detect`` makes a backend a call.
-_FULL_RESOLUTION: dict[
-    tuple[str, int, tuple[tuple[str, Any], ...]], tuple[Any, threading.Lock]
-] = {}
-_FULL_RESOLUTION_LOCK = threading.Lock()
+class _DetectorPool:
+    """Library detectors of one family and one set of settings, lent one caller at a time.
+
+    The C detector keeps per-call state, so a detector serves one call at a time; a caller
+    that finds none free gets a new one, so threads detect in parallel as with a detector
+    each. Building one takes 49 ms for tag36h11 (its decode table), and ``posekit.detect``
+    makes a backend a call: the pools are the process's (:func:`_detector_pool`), and a
+    detector outlives the backend that first asked for it.
+    """
+
+    def __init__(self, library_name: str, build: Callable[[], Any]) -> None:
+        self.library_name = library_name
+        self._build = build
+        self._free: list[Any] = []
+        self._lock = threading.Lock()
+
+    @contextmanager
+    def borrow(self) -> Iterator[Any]:
+        with self._lock:
+            detector = self._free.pop() if self._free else None
+        if detector is None:
+            try:
+                detector = self._build()
+            except (RuntimeError, ValueError) as exc:
+                raise InvalidInputError(
+                    f"AprilTag detector for {self.library_name!r} refused: {exc}"
+                ) from exc
+        try:
+            yield detector
+        finally:
+            with self._lock:
+                self._free.append(detector)
 
 
-def _full_resolution_detector(
-    library_name: str, max_hamming: int, settings: dict[str, Any]
-) -> tuple[Any, threading.Lock]:
-    """The process's decimation-1 detector for these settings, and its lock."""
-    key = (library_name, max_hamming, tuple(sorted(settings.items())))
-    with _FULL_RESOLUTION_LOCK:
-        entry = _FULL_RESOLUTION.get(key)
-        if entry is None:
-            import apriltag
+_POOLS: dict[tuple[str, float, int, tuple[tuple[str, Any], ...]], _DetectorPool] = {}
+_POOLS_LOCK = threading.Lock()
 
-            detector = apriltag.apriltag(
-                library_name, decimate=1.0, maxhamming=max_hamming, **settings
-            )
-            entry = _FULL_RESOLUTION[key] = (detector, threading.Lock())
-    return entry
+
+def _detector_pool(
+    library_name: str, decimate: float, max_hamming: int, settings: dict[str, Any]
+) -> _DetectorPool:
+    """The process's pool of library detectors for a family at these settings."""
+    key = (library_name, float(decimate), max_hamming, tuple(sorted(settings.items())))
+    with _POOLS_LOCK:
+        pool = _POOLS.get(key)
+        if pool is None:
+
+            def build() -> Any:
+                import apriltag  # the C extension loads libapriltag.so.3; docs/conventions.md
+
+                return apriltag.apriltag(
+                    library_name, decimate=decimate, maxhamming=max_hamming, **settings
+                )
+
+            pool = _POOLS[key] = _DetectorPool(library_name, build)
+    return pool
 
 
 def from_library(det: dict[str, Any], family: str) -> Detection:
