@@ -145,7 +145,8 @@ def _write(
     for i, spec in enumerate(specs):
         image, truths = render_scene(spec)
         name = f"images/{label}_{seed:04d}_{i:05d}.png"
-        if not cv2.imwrite(str(folder / name), image, [cv2.IMWRITE_PNG_COMPRESSION, 6]):
+        # OpenCV's default compression: 12 ms and 0.55 MB a 1280x720 render (level 6: 63 ms).
+        if not cv2.imwrite(str(folder / name), image):
             raise PosekitError(f"{folder / name}: could not write the image.")
         line: dict[str, Any] = {
             "image": name,

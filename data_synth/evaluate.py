@@ -8,6 +8,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
 from data_synth.render import TagTruth, render_scene
@@ -29,6 +30,7 @@ __all__ = [
     "corner_chi2",
     "default_backend",
     "detector_for",
+    "evaluate_rendered",
     "evaluate_scenes",
     "match_detections",
     "sequence_jitter",
@@ -359,8 +361,19 @@ def evaluate_scenes(
     The scenes must share one camera (as :func:`data_synth.dataset.dataset_specs` makes them).
     """
     rendered = [render_scene(spec) for spec in specs]
+    return evaluate_rendered(rendered, specs[0].camera_model(), backend, **options)
+
+
+def evaluate_rendered(
+    rendered: Sequence[tuple[npt.NDArray[np.uint8], list[TagTruth]]],
+    camera: Camera,
+    backend: str | None = None,
+    **options: Any,
+) -> tuple[Summary, list[Match]]:
+    """Run the pipeline on scenes :func:`~data_synth.render.render_scene` rendered with one
+    ``camera``, and compare with their truth."""
     truths = [t for _image, scene_truth in rendered for t in scene_truth]
-    detector = detector_for(truths, specs[0].camera_model(), backend, **options)
+    detector = detector_for(truths, camera, backend, **options)
     matches: list[Match] = []
     false_positives = 0
     for image, scene_truth in rendered:

@@ -38,8 +38,11 @@ __all__ = ["TagTruth", "marker_cells", "render_scene", "tag_corners_3d"]
 
 FloatArray = npt.NDArray[np.float64]
 
-#: Rows of sub-pixel samples rendered at once (bounds memory for large tags).
-_ROWS_PER_CHUNK = 64
+#: Sub-pixel samples rendered at once (whole rows of them, at least one). Each array of a chunk
+#: is then 256 KiB, and glibc's malloc reuses them from chunk to chunk; at 64 rows a chunk (up
+#: to 4 MiB an array) it served them from fresh pages, about 50 000 page faults and half the
+#: time of a scene (occluded, standard: 2.0 -> 1.1-1.4 s for four scenes, same bytes).
+_SAMPLES_PER_CHUNK = 1 << 15
 
 
 @dataclass(frozen=True)
@@ -149,8 +152,9 @@ def _render_tag(
     ss = spec.supersample
     offsets = (np.arange(ss) + 0.5) / ss - 0.5
     xs = np.arange(x0, x1 + 1)
-    for r0 in range(y0, y1 + 1, _ROWS_PER_CHUNK):
-        r1 = min(r0 + _ROWS_PER_CHUNK, y1 + 1)
+    rows = max(1, _SAMPLES_PER_CHUNK // (len(xs) * ss * ss))
+    for r0 in range(y0, y1 + 1, rows):
+        r1 = min(r0 + rows, y1 + 1)
         ys = np.arange(r0, r1)
         grid_y, grid_x = np.meshgrid(ys, xs, indexing="ij")
         u = grid_x[..., None, None] + offsets[None, None, None, :]
@@ -207,14 +211,19 @@ def _sample_cells(
     col_lo = np.clip(ku, 0, size - 1).astype(np.intp)  # padded index of cell ku - 1
     row_hi = np.clip(kv + 1, 0, size - 1).astype(np.intp)
     row_lo = np.clip(kv, 0, size - 1).astype(np.intp)
+    # The cells flat, NaN (background) as 0 with a mask: one gather a neighbour, not three.
+    tag_cells = np.isfinite(padded)
+    values = np.where(tag_cells, padded, 0.0).ravel()
+    covered = tag_cells.ravel()
     sums = np.zeros(len(ideal))
     weights = np.zeros(len(ideal))
     for rows, wr in ((row_lo, 1.0 - av), (row_hi, av)):
+        first = rows * size
         for cols, wc in ((col_lo, 1.0 - au), (col_hi, au)):
-            value = padded[rows, cols]
-            inside = np.isfinite(value) & front
-            w = np.where(inside, wr * wc, 0.0)
-            sums += w * np.where(inside, value, 0.0)
+            index = first + cols
+            w = wr * wc
+            w *= covered[index] & front
+            sums += w * values[index]
             weights += w
     return sums, weights
 

@@ -18,9 +18,18 @@ import posekit
 from data_synth.render import TagTruth, render_scene
 from data_synth.spec import CameraSpec, SceneSpec, TagSpec, as_mat3, as_vec3
 from posekit import Layout, Transform
+from posekit.engines.local import keep_freed_memory
 from posekit.records import read_jsonl
 
 REALDATA = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Each test process keeps freed memory for reuse, as posekit's batch workers do: the
+    suite renders and detects hundreds of scenes, and with glibc's defaults their arrays came
+    from fresh pages (the in-process engine set this anyway, at a point that depended on the
+    order in which the tests ran)."""
+    keep_freed_memory()
 
 
 @pytest.fixture(scope="session")

@@ -229,22 +229,38 @@ def ship_bytes(folder: Path, tmp_path: Path, dask_commands: str) -> None:
     ).read_bytes()
 
 
+def _killed_run_args(folder: Path) -> list[str]:
+    images = str(folder / "images" / "*_0*.png")
+    return ["detect", images, "--quiet", "--engine", "dask", "--workers", "3"]
+
+
+@pytest.fixture(scope="module")
+def clean_run(folder: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The records of the killed-worker test's run with no worker killed, made once."""
+    out = tmp_path_factory.mktemp("clean") / "clean.jsonl"
+    code, stderr = finish(posekit(*_killed_run_args(folder), "--out", str(out)))
+    assert code == 0, stderr
+    return out
+
+
 @pytest.mark.parametrize(
     ("allowed_failures", "kills", "named"),
     [(3, 1, False), (0, 1, False), (0, 2, True)],
     ids=["dask-reruns", "retried-alone", "named-failure"],
 )
 def test_a_killed_dask_worker_loses_and_duplicates_nothing(
-    folder: Path, tmp_path: Path, allowed_failures: int, kills: int, named: bool
+    folder: Path,
+    clean_run: Path,
+    tmp_path: Path,
+    allowed_failures: int,
+    kills: int,
+    named: bool,
 ) -> None:
     """A LocalCluster of three workers, one SIGKILLed while it reads the large image. Dask
     re-runs the task on another worker; a task that reached ``allowed-failures`` is run image
     by image; an image that kills its worker then too is named (exit 1), nothing else lost,
     nothing duplicated."""
-    images = str(folder / "images" / "*_0*.png")
-    common = ["detect", images, "--quiet", "--engine", "dask", "--workers", "3"]
-    code, _ = finish(posekit(*common, "--out", str(tmp_path / "clean.jsonl")))
-    assert code == 0
+    common = _killed_run_args(folder)
     big = next((folder / "images").glob("*_big.png"))
     env = {"DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": str(allowed_failures)}
     started = posekit(*common, "--out", str(tmp_path / "killed.jsonl"), env=env)
@@ -254,8 +270,8 @@ def test_a_killed_dask_worker_loses_and_duplicates_nothing(
     killer.stop.set()
     killer.join()
     assert killer.killed == kills
-    clean = (tmp_path / "clean.jsonl").read_text()
-    expected = per_image(tmp_path / "clean.jsonl")
+    clean = clean_run.read_text()
+    expected = per_image(clean_run)
     assert big.name in expected and len(expected) == 13
     if not named:
         assert code == 0, stderr

@@ -12,8 +12,13 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import numpy.typing as npt
+
 from data_synth.dataset import dataset_specs
-from data_synth.evaluate import Match, Summary, evaluate_scenes
+from data_synth.evaluate import Match, Summary, evaluate_rendered
+from data_synth.render import TagTruth, render_scene
+from posekit.camera import Camera
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -55,8 +60,22 @@ def measure(
 ) -> tuple[Summary, tuple[Match, ...]]:
     """posekit's pipeline (``refine`` as ``posekit eval --refine`` takes it) on the seeded
     scenes ``posekit synth`` would write."""
-    summary, matches = evaluate_scenes(dataset_specs(preset, scenes, seed), refine=refine)
+    camera, rendered = _rendered(preset, scenes, seed)
+    summary, matches = evaluate_rendered(rendered, camera, refine=refine)
     return summary, tuple(matches)
+
+
+@cache
+def _rendered(
+    preset: str, scenes: int, seed: int
+) -> tuple[Camera, tuple[tuple[npt.NDArray[np.uint8], list[TagTruth]], ...]]:
+    """The scenes, rendered once for both tables (rendering is most of a measurement: 19 of
+    20 s on ``occluded``), read-only."""
+    specs = dataset_specs(preset, scenes, seed)
+    rendered = tuple(render_scene(spec) for spec in specs)
+    for image, _truth in rendered:
+        image.flags.writeable = False
+    return specs[0].camera_model(), rendered
 
 
 def main(names: list[str]) -> None:
