@@ -15,7 +15,7 @@ import pytest
 
 import posekit
 from data_synth.render import TagTruth
-from data_synth.spec import SceneSpec
+from data_synth.spec import CameraSpec, SceneSpec
 from posekit import Camera, Detector, ImageError, InvalidInputError, angle_between
 from posekit.backends.apriltag import APRILTAG_PIXEL_OFFSET, AprilTagBackend
 from posekit.pose import tag_object_points
@@ -561,7 +561,6 @@ def fisheye_room() -> tuple:
     import posekit.refine
     from data_synth.render import render_scene
     from data_synth.room import room_specs
-    from data_synth.spec import CameraSpec
 
     lens = CameraSpec(620.0, 620.0, 639.5, 359.5, dist=(-0.02, 0.004, 0.0, 0.0), model="fisheye")
     room, specs = room_specs(12, seed=1, camera=lens)
@@ -958,20 +957,22 @@ def test_the_corner_covariance_moves_the_sides_together_with_their_shared_levels
     """The tag's shared levels' error moves all four sides together: in and out (the tag's
     size, so its range), which independent sides would call four times less likely than it
     is. Over 40 noise seeds of one tag per cell size (3, 4 and 6 px), the variance of the
-    corners' mean outward shift against the covariance's prediction: 0.49, 0.67 and 1.05
-    measured (40 seeds each: about 20 % sampling error), 1.30, 1.33 and 2.27 with the sides'
-    covariance taken independent."""
+    corners' mean outward shift against the covariance's prediction: 0.56, 0.67 and 1.13
+    measured (40 seeds each: about 20 % sampling error), 1.48, 1.34 and 2.43 with the sides'
+    covariance taken independent. The views are 640x360, the tag at their centre (1280x720,
+    twice the time: 0.49, 0.67, 0.96 and 1.30, 1.33, 2.07)."""
     import posekit.refine
     from data_synth.render import render_scene
     from posekit.pose import corner_covariance_ideal
 
     views: dict[float, list] = {}  # cell size -> (spec, image, truths) per noise seed
+    camera = CameraSpec(900.0, 900.0, 319.5, 179.5)
     for cell_px in (3.0, 4.0, 6.0):
         tag = tag_spec(
             tag_id=3, size=0.06, distance=900.0 * 0.06 / 8 / cell_px, tilt_deg=(20.0, 10.0)
         )
         specs = [
-            SceneSpec(1280, 720, CAMERA, (tag,), seed=seed, blur_sigma=0.8, noise_sigma=4.0)
+            SceneSpec(640, 360, camera, (tag,), seed=seed, blur_sigma=0.8, noise_sigma=4.0)
             for seed in range(40)
         ]
         views[cell_px] = [(spec, *render_scene(spec)) for spec in specs]
