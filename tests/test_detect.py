@@ -3,9 +3,12 @@ solutions, the a,b,d,f,g,h agreement with solvePnP, input handling and thread sa
 
 from __future__ import annotations
 
+import os
+import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import cv2
@@ -316,6 +319,31 @@ def test_library_detectors_are_built_once_a_process_and_lent_one_thread_at_a_tim
     with pool.borrow() as c:
         assert c in (a, b)  # and both are lent again
     assert len(built) == 3
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="os.fork is POSIX's")
+@pytest.mark.filterwarnings("ignore:This process .* is multi-threaded:DeprecationWarning")
+def test_a_child_forked_while_a_pool_was_locked_can_detect(one_tag: tuple) -> None:
+    """A thread of the parent holding a pool's lock at the fork would leave the child's copy
+    locked for ever (a child has only the forking thread)."""
+    from posekit.backends.apriltag import AprilTagBackend
+
+    _camera, image, truth, _spec = one_tag
+    backend = AprilTagBackend()
+    (pool,) = backend._pools.values()
+    with pool._lock:  # as another thread would be, inside borrow
+        pid = os.fork()
+        if pid == 0:  # the child: detect, and report by exit code
+            code = 0 if [d.id for d in backend.detect(image)] == [truth.id] else 3
+            os._exit(code)
+    deadline = time.monotonic() + 60
+    while (done := os.waitpid(pid, os.WNOHANG)) == (0, 0) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    if done == (0, 0):
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+    assert done != (0, 0), "the child hung on the pool's lock"
+    assert os.waitstatus_to_exitcode(done[1]) == 0
 
 
 def test_pnp_agreement_on_many_rendered_tags_both_backends() -> None:

@@ -10,6 +10,7 @@ Conventions converted here, once (``docs/conventions.md``):
 from __future__ import annotations
 
 import math
+import os
 import threading
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -227,6 +228,19 @@ class _DetectorPool:
 
 _POOLS: dict[tuple[str, float, int, tuple[tuple[str, Any], ...]], _DetectorPool] = {}
 _POOLS_LOCK = threading.Lock()
+
+
+def _unlock_pools_in_child() -> None:
+    """A forked child has one thread: a lock another thread of the parent held is free
+    again. A detector that thread was using is not among the free ones, so never lent."""
+    global _POOLS_LOCK
+    _POOLS_LOCK = threading.Lock()
+    for pool in _POOLS.values():
+        pool._lock = threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_unlock_pools_in_child)
 
 
 def _detector_pool(
