@@ -199,7 +199,9 @@ class _DetectorPool:
     that finds none free gets a new one, so threads detect in parallel as with a detector
     each. Building one takes 49 ms for tag36h11 (its decode table), and ``posekit.detect``
     makes a backend a call: the pools are the process's (:func:`_detector_pool`), and a
-    detector outlives the backend that first asked for it.
+    detector outlives the backend that first asked for it. The process keeps as many as
+    ever detected at once for each settings, about 36 MB each for tag36h11 at
+    ``max_hamming=2`` (most of it the decode table).
     """
 
     def __init__(self, library_name: str, build: Callable[[], Any]) -> None:
