@@ -145,7 +145,7 @@ def _write(
     for i, spec in enumerate(specs):
         image, truths = render_scene(spec)
         name = f"images/{label}_{seed:04d}_{i:05d}.png"
-        # OpenCV's default compression: 12 ms and 0.55 MB a 1280x720 render (level 6: 63 ms).
+        # OpenCV's default compression: 12-17 ms and 0.55 MB a 1280x720 render (level 6: 63-73).
         if not cv2.imwrite(str(folder / name), image):
             raise PosekitError(f"{folder / name}: could not write the image.")
         line: dict[str, Any] = {
