@@ -300,7 +300,7 @@ class Detector:
                 for f, ds in zip(found, batch, strict=True)
             ]
             batch = self._refined(batch, found, quantisation)
-            if isinstance(self._backend, AprilTagBackend) and self._backend.decimate != 1.0:
+            if isinstance(self._backend, AprilTagBackend):
                 batch = self._declined_again(batch, found)
             camera = self.camera
             if self.backend_name == "apriltag" and camera is not None and camera.has_distortion:

@@ -621,11 +621,10 @@ def _evaluate(
         residual -= step * (cdf + px.near.bits * near.cdf_u)
         residual -= pb[:, _C : _C + 1] * px.near.outer * near.cdf_v
     residual *= px.mask
-    model = None if px.censored is None else px.values - residual
     squares = np.einsum("ij,ij->i", residual, residual, dtype=np.float64)
     live = None
-    if px.censored is not None and model is not None:
-        live = _censored(residual, squares, px.values, model, px.mask, px.censored)
+    if px.censored is not None:
+        live = _censored(residual, squares, px.values, px.mask, px.censored)
     return _State(residual, z, cdf, np.add.reduceat(squares, first_block, axis=0), near, live)
 
 
@@ -633,7 +632,6 @@ def _censored(
     residual: Float32Array,
     squares: FloatArray,
     values: Float32Array,
-    model: Float32Array,
     mask: Float32Array,
     censored: _Censored,
 ) -> Float32Array:
@@ -665,11 +663,11 @@ def _censored(
     rows = np.flatnonzero(censored.blocks)
     if not len(rows):
         return live
-    m, on = model[rows], censored.sigma[rows] > 0
+    was, on = residual[rows], censored.sigma[rows] > 0
+    m = values[rows] - was  # the model, on these sides' blocks only
     lower, upper = censored.lower[rows], censored.upper[rows]
     sensor = np.clip(m, lower, upper)
     scale = ((m > lower) & (m < upper)).astype(np.float32)
-    was = residual[rows]
     new = np.where(on, values[rows] - sensor, was) * mask[rows]
     change = new * new - was * was
     # The censored pixels, sparse: their Tobit terms.
@@ -1355,9 +1353,10 @@ def _fit_edges(
     line_cov, line_shared = _line_covariance(JtJ, cost, measured, n, origin, levels_root, pooled)
     flat = np.abs(z.reshape(-1)[layout.dest]) > _FLAT_Z
     final = residual.reshape(-1)[layout.dest].astype(np.float64)
-    if px.censored is not None and band.clipped is not None:
-        # A censored pixel's residual is its likelihood's gradient, not a measured error.
-        final[(band.clipped != 0) & (px.censored.sigma.reshape(-1)[layout.dest] > 0)] = 0.0
+    if band.clipped is not None:
+        # A censored pixel's residual is its likelihood's gradient, not a measured error
+        # (every clipped pixel's side is fitted as censored, _censored_pixels).
+        final[band.clipped != 0] = 0.0
     factor = _correlation_inflation(final, band.edge, band.neighbours, n_edges, flat)
     if jpeg is not None:
         # JPEG's correlation of a plain tag's residuals is its rounding, which _jpeg_lines

@@ -116,17 +116,16 @@ class AprilTagBackend:
             with pool.borrow():
                 pass  # builds one now: a setting the library refuses fails here
 
+    def _pool(self, name: str, decimate: float) -> _DetectorPool:
+        """The process's pool of library detectors of family ``name`` at ``decimate`` for
+        this backend's settings."""
+        library_name = self._library_names[name]
+        assert library_name is not None  # checked in __init__
+        return _detector_pool(library_name, decimate, self.acceptance[name][0], self._settings)
+
     def _pools_at(self, decimate: float) -> dict[str, _DetectorPool]:
-        """Per family, the process's pool of library detectors at ``decimate`` for this
-        backend's settings."""
-        pools = {}
-        for name in self.families:
-            library_name = self._library_names[name]
-            assert library_name is not None  # checked in __init__
-            pools[name] = _detector_pool(
-                library_name, decimate, self.acceptance[name][0], self._settings
-            )
-        return pools
+        """Per family, :meth:`_pool` at ``decimate``."""
+        return {name: self._pool(name, decimate) for name in self.families}
 
     def _pools_for(self, gray: GrayImage) -> dict[str, _DetectorPool]:
         """The detectors to run on an image: an image too small to decimate safely is
@@ -153,9 +152,10 @@ class AprilTagBackend:
             return None
         height, width = gray.shape[:2]
         low, high = detection.corners.min(axis=0), detection.corners.max(axis=0)
-        if np.max(high - low) > REDETECT_MAX_PX:
+        size = float(np.max(high - low))
+        if size > REDETECT_MAX_PX:
             return None  # a large tag's decimated quad is good; its crop would cost much
-        pad = 0.25 * float(np.max(high - low)) + _CROP_MARGIN_PX
+        pad = 0.25 * size + _CROP_MARGIN_PX
         # The crop starts on the library's 4-pixel threshold tiles, as the whole image's do.
         x0, y0 = (np.maximum(np.floor(low - pad), 0) // 4 * 4).astype(int)
         x1 = int(min(np.ceil(high[0] + pad), width))
@@ -163,18 +163,18 @@ class AprilTagBackend:
         if min(x1 - x0, y1 - y0) < MIN_SIDE_PX:
             return None
         crop = np.ascontiguousarray(gray[y0:y1, x0:x1])
-        with self._pools_at(1.0)[detection.family].borrow() as detector:
+        with self._pool(detection.family, 1.0).borrow() as detector:
             found = detector.detect(crop)
         offset = np.array([x0, y0], dtype=np.float64)
         floor = self.acceptance[detection.family][1]
-        reach = 0.25 * float(np.max(high - low))
         for det in found:
             if int(det["id"]) != detection.id or det["margin"] < floor:
                 continue
             again = from_library(det, detection.family)
             corners = again.corners + offset
-            if np.linalg.norm(quad_center(corners) - detection.center) <= reach:
-                return replace(again, corners=corners, center=quad_center(corners))
+            center = quad_center(corners)
+            if np.linalg.norm(center - detection.center) <= 0.25 * size:
+                return replace(again, corners=corners, center=center)
         return None
 
     def detect(self, gray: GrayImage) -> list[Detection]:
