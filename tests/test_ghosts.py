@@ -31,8 +31,12 @@ def negatives() -> list[np.ndarray]:
 @pytest.mark.parametrize("decimate", [2.0, 1.0])
 @pytest.mark.parametrize("family", [*WEAK, "tag36h11"])
 def test_no_ghosts_on_tagless_renders(negatives: list, family: str, decimate: float) -> None:
+    """All 200 at the default decimation; the first 100 at decimation 1, which sees the most
+    candidate quads and costs 71 ms an image in the C library (the other 100 passed too when
+    measured, and took a minute of the suite's time)."""
     detector = posekit.Detector(family, decimate=decimate, refine=False)
-    assert sum(len(detector.detect(image)) for image in negatives) == 0
+    images = negatives if decimate == 2.0 else negatives[:100]
+    assert sum(len(detector.detect(image)) for image in images) == 0
 
 
 @pytest.mark.parametrize("family", ["DICT_4X4_1000", "DICT_4X4_50", "tag16h5"])
