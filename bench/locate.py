@@ -24,8 +24,9 @@ Run: ``.venv/bin/python bench/locate.py [--scenes 40] [--noise-renders 200] [--b
    on renders that blur the integrated pixels, as the presets do, and on renders blurred
    before the pixels integrate, as a lens does (``SceneSpec.blur_first``). The first moves
    an edge along a pixel row or column by up to 0.03 px with its sub-pixel phase
-   (``data_synth.render``, "Blur"): an error no covariance from the residuals holds, and on
-   these boards the larger part of what keeps the first figure under 0.90.
+   (``data_synth.render``, "Blur"): an error the residuals do not show, which the corner
+   covariance holds per side (``posekit.refine.PHASE_ERROR_PX``; without it 0.843 and 0.945
+   of 200 scenes, with it 0.939 and 0.955).
 """
 
 from __future__ import annotations

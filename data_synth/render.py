@@ -17,7 +17,9 @@ where the edge falls within its pixel: an edge along a pixel row or column is fi
 edges sweep every phase and average it out. A lens blurs before the pixels integrate, and
 ``SceneSpec.blur_first`` renders that way (:func:`_blurred_first`; the same fronto edge is
 then within 0.004 px at every phase), at the same cost. The presets, and the
-thresholds in tests/regression, still use the default.
+thresholds in tests/regression, still use the default. posekit's corner covariance holds
+the phase's error per side (``posekit.refine.PHASE_ERROR_PX``), as a camera's own filters
+of its integrated pixels make it too.
 """
 
 from __future__ import annotations

@@ -51,7 +51,7 @@ from scipy.special import log_ndtr, ndtr, ndtri
 
 from posekit.camera import Camera, corners_jacobian
 from posekit.errors import InvalidInputError
-from posekit.jpeg import Quantisation, dct_blocks
+from posekit.jpeg import _BLOCK_DCT, Quantisation, dct_blocks
 from posekit.validation import FloatArray
 
 __all__ = [
@@ -1027,6 +1027,8 @@ class _Jpeg(NamedTuple):
 JPEG_MODEL_CELL_PX = 8.0
 #: Terms of the rounding error's Fourier series (:func:`_rounding_moments`).
 _ROUNDING_TERMS = 24
+#: A term of the rounding's series whose noise damping is under this everywhere ends it.
+_NEGLIGIBLE_TERM = 1e-12
 
 
 def _jpeg_lines(
@@ -1052,9 +1054,11 @@ def _jpeg_lines(
 
     - For a tag ``jpeg.plain``, the fitted tag (black inside its four lines, white out,
       blurred by each side's width, at a side's levels; :func:`_quad_blocks`) is transformed
-      block by block, and each coefficient's rounding error has the mean and variance of
-      :func:`_rounding_moments` under the image noise ``noise`` (T,) grey levels: the mean is
-      the shift, taken off the line, the variance the covariance. Where the noise is small
+      block by block, and each decoded coefficient's error has the mean and variance of
+      :func:`_rounding_moments` under the image noise that :func:`_noise_before_rounding`
+      reads from the sides' median residual RMS ``noise`` (T,): the mean is the shift,
+      taken off the line, the variance the covariance (noise and rounding together;
+      ``_fit_edges`` adds no residual covariance for these lines). Where the noise is small
       against the step, the error is about determined by the step's phase in the block; along
       a side whose blocks hold the same step at slowly moving phase it is much the same in
       every block, so it moves the whole side, and a large tag's residuals, which average it
@@ -1127,7 +1131,15 @@ def _jpeg_lines(
         steps = jpeg.steps[jpeg.image[k_tag]]
         coefficients = dct_blocks(model - 128.0)
         expected = np.zeros((len(keys), 64))
-        mean, spread = _rounding_moments(coefficients, steps, noise[k_tag])
+        slot = np.full(len(keys), -1)
+        slot[modelled] = np.arange(len(modelled))
+        pixel_block = slot[block[piece]]
+        inside = pixel_block >= 0
+        place_in_block = ((at[:, 1] % 8) * 8 + at[:, 0] % 8)[inside]
+        sigma = _noise_before_rounding(
+            coefficients, steps, k_tag, noise, pixel_block[inside], place_in_block
+        )
+        mean, spread = _rounding_moments(coefficients, steps, sigma[k_tag])
         expected[modelled], variance[modelled] = mean.reshape(-1, 64), spread.reshape(-1, 64)
         moved = (G * expected[block][:, None, :]).sum(axis=2)  # (R, 2)
         np.add.at(shift, piece_edge, moved)
@@ -1190,27 +1202,100 @@ def _quad_blocks(
 def _rounding_moments(
     coefficients: FloatArray, steps: FloatArray, noise: FloatArray
 ) -> tuple[FloatArray, FloatArray]:
-    """The mean and the variance of the rounding error ``Q round((c + n) / Q) - (c + n)`` of
-    coefficients ``c`` (K, 8, 8) under steps ``Q`` (K, 8, 8), over normal noise ``n`` of sigma
-    ``noise`` (K,). The sawtooth's Fourier series, ``(Q / pi) sum_k (-1)^k / k sin(2 pi k c /
-    Q)``, and its square's, ``Q^2 / 12 + (Q^2 / pi^2) sum_k (-1)^k / k^2 cos(2 pi k c / Q)``,
-    each term damped by the noise's characteristic function ``exp(-2 pi^2 k^2 sigma^2 /
-    Q^2)`` (white pixel noise is white over an orthonormal DCT, of the same sigma). Without
-    noise the error is determined, ``-c`` for a coefficient rounded to 0; under noise of half
-    a step or more, about 0 on average and uniform over the step."""
-    k = np.arange(1, _ROUNDING_TERMS + 1, dtype=np.float64)[:, None, None, None]
+    """The mean and the variance of the error ``E = Q round((c + n) / Q) - c`` of the decoded
+    coefficients against the noiseless ones ``c`` (K, 8, 8), under steps ``Q`` (K, 8, 8) and
+    normal noise ``n`` of sigma ``noise`` (K,): the rounding error ``R = Q round((c + n) /
+    Q) - (c + n)`` plus the noise. R is the sawtooth's Fourier series, ``(Q / pi) sum_k
+    (-1)^k / k sin(2 pi k (c + n) / Q)``, and its square's is ``Q^2 / 12 + (Q^2 / pi^2)
+    sum_k (-1)^k / k^2 cos(2 pi k (c + n) / Q)``; over the noise each term is damped by its
+    characteristic function ``d_k = exp(-2 pi^2 k^2 sigma^2 / Q^2)`` (white pixel noise is
+    white over an orthonormal DCT, of the same sigma), and ``E[R n] = 2 sigma^2 sum_k (-1)^k
+    d_k cos(2 pi k c / Q)`` (Stein's lemma). So ``E[E^2] = E[R^2] + 2 E[R n] + sigma^2``.
+    Under noise much finer than the step, a coefficient away from a rounding boundary decodes
+    to the same value whatever the noise: the error is determined, ``-c`` for one rounded to
+    0, and its variance about 0 (R takes the noise off again). Under noise of half a step or
+    more the rounding is uniform over the step: mean about 0, variance ``Q^2 / 12 +
+    sigma^2``."""
     safe = np.where(steps > 0, steps, 1.0)
     phase = 2.0 * np.pi * coefficients / safe
-    damping = np.exp(-2.0 * np.pi**2 * k**2 * (noise[:, None, None] / safe) ** 2)
-    sign = (-1.0) ** k
-    mean = safe / np.pi * (sign / k * np.sin(k * phase) * damping).sum(axis=0)
-    square = safe**2 / 12.0 + safe**2 / np.pi**2 * (sign / k**2 * np.cos(k * phase) * damping).sum(
-        axis=0
-    )
+    step_cos, step_sin = np.cos(phase), np.sin(phase)
+    cos_k, sin_k = step_cos.copy(), step_sin.copy()  # cos(k phase), sin(k phase) at k = 1
+    base = np.exp(-2.0 * np.pi**2 * (noise[:, None, None] / safe) ** 2)
+    damping, growth = base.copy(), base**3  # b^(k^2) and b^(2 k + 1), at k = 1
+    base2 = base * base
+    sines = np.zeros_like(phase)  # sum_k (-1)^k / k sin(k phase) d_k
+    cosines = np.zeros_like(phase)  # sum_k (-1)^k cos(k phase) d_k
+    cosines_k2 = np.zeros_like(phase)  # sum_k (-1)^k / k^2 cos(k phase) d_k
+    for k in range(1, _ROUNDING_TERMS + 1):
+        sign = -1.0 if k % 2 else 1.0
+        term = sign * cos_k * damping
+        cosines += term
+        cosines_k2 += term / (k * k)
+        sines += sign / k * sin_k * damping
+        if k == _ROUNDING_TERMS or not damping.max(initial=0.0) > _NEGLIGIBLE_TERM:
+            break
+        # Angle addition and b^((k + 1)^2) = b^(k^2) b^(2 k + 1): products, no trigonometry.
+        cos_k, sin_k = cos_k * step_cos - sin_k * step_sin, sin_k * step_cos + cos_k * step_sin
+        damping = damping * growth
+        growth = growth * base2
+    mean = safe / np.pi * sines
+    rounding_square = safe**2 / 12.0 + safe**2 / np.pi**2 * cosines_k2
+    sigma2 = (noise**2)[:, None, None]
+    square = rounding_square + sigma2 * (1.0 + 4.0 * cosines)
     compressed = steps > 0
     return np.where(compressed, mean, 0.0), np.where(
         compressed, np.maximum(square - mean**2, 0.0), 0.0
     )
+
+
+def _noise_before_rounding(
+    coefficients: FloatArray,
+    steps: FloatArray,
+    tag: npt.NDArray[np.intp],
+    rms: FloatArray,
+    pixel_block: npt.NDArray[np.intp],
+    pixel_place: npt.NDArray[np.intp],
+) -> FloatArray:
+    """(T,) each tag's image noise before JPEG rounded it: the sigma under which the decoded
+    error (:func:`_rounding_moments`) at its sides' pixels has a mean square of its residuals'
+    ``rms`` (T,) squared. The residuals hold the noise and the rounding together, and
+    rounding can take noise off as well as add error, so the RMS itself is not the noise: on
+    the ``jpeg`` renders (noise 3, quality 50-75) the sides' median RMS is 2.7-5.7, and this
+    reads 1.8-3.9. ``coefficients`` and ``steps`` (K, 8, 8) are the tags' modelled blocks'
+    (``tag`` (K,), sorted, each block's tag); the pixels are at ``pixel_place`` (P,) (row * 8
+    + column) of the blocks ``pixel_block`` (P,). The mean square is taken at
+    ``_NOISE_GRID`` fractions of the RMS over at most about ``_NOISE_BLOCKS`` blocks a tag,
+    spread along its sides, and interpolated."""
+    first = np.searchsorted(tag, tag)  # each block's tag's first block
+    count = np.bincount(tag, minlength=len(rms))[tag]
+    kept = (np.arange(len(tag)) - first) % np.maximum(count // _NOISE_BLOCKS, 1) == 0
+    slot = np.cumsum(kept) - 1
+    pixels = kept[pixel_block]
+    block, place = slot[pixel_block[pixels]], pixel_place[pixels]
+    coefficients, steps, tag = coefficients[kept], steps[kept], tag[kept]
+    basis = _BLOCK_DCT[:, place].T  # (P, 64): each coefficient's weight at the pixel
+    pixel_tag = tag[block]
+    counts = np.maximum(np.bincount(pixel_tag, minlength=len(rms)), 1)
+    rms = rms.astype(np.float64)
+    squares = np.empty((len(_NOISE_GRID), len(rms)))
+    for i, fraction in enumerate(_NOISE_GRID):
+        mean, variance = _rounding_moments(coefficients, steps, fraction * rms[tag])
+        m, v = mean.reshape(-1, 64)[block], variance.reshape(-1, 64)[block]
+        square = (basis**2 * v).sum(axis=1) + (basis * m).sum(axis=1) ** 2
+        squares[i] = np.bincount(pixel_tag, square, minlength=len(rms)) / counts
+    # The mean square grows with the noise; an RMS^2 past the last grid point reads as the
+    # RMS itself (the residuals hold more than the noise and the rounding), one under the
+    # first as its tenth (without noise the series converges slowly, and is not used).
+    out: FloatArray = rms * np.array(
+        [np.interp(rms[t] ** 2, squares[:, t], _NOISE_GRID) for t in range(len(rms))]
+    )
+    return out
+
+
+#: Fractions of the residuals' RMS at which :func:`_noise_before_rounding` evaluates the
+#: decoded error, and about the most blocks a tag it takes.
+_NOISE_GRID = np.linspace(0.1, 1.0, 10)
+_NOISE_BLOCKS = 32
 
 
 def _rounding_variance(
@@ -1358,15 +1443,19 @@ def _fit_edges(
         # (every clipped pixel's side is fitted as censored, _censored_pixels).
         final[band.clipped != 0] = 0.0
     factor = _correlation_inflation(final, band.edge, band.neighbours, n_edges, flat)
+    modelled = np.zeros(n_edges, dtype=bool)
     if jpeg is not None:
         # JPEG's correlation of a plain tag's residuals is its rounding, which _jpeg_lines
         # models: they are not scaled for it too.
         modelled = np.repeat(jpeg.steps[jpeg.image].any(axis=(1, 2)) & jpeg.plain, 4)
         factor = np.where(modelled, 1.0, factor)
-    line_cov *= factor[:, None, None]
     if sides is not None:  # the levels' share, by their tag's sides' mean factor
         tag_factor = np.repeat(factor.reshape(-1, 4).mean(axis=1), 4)
         line_shared *= np.sqrt(tag_factor)[:, None, None]
+    # A plain tag's lines get the covariance of its decoded pixels' error from _jpeg_lines,
+    # the noise and the rounding together; the residuals', which take that same error as
+    # independent pixels', is not added to it.
+    line_cov *= np.where(modelled, 0.0, factor)[:, None, None]
     ok &= np.isfinite(line_cov).all(axis=(1, 2))
     alpha, rho_out = params[:, _ALPHA], params[:, _RHO] + (n * origin).sum(-1)
     line_jpeg = None
@@ -1738,10 +1827,12 @@ def _fit_tags(
     # Near-parallel sides meet nowhere; judged here, before a lens map hides the NaN.
     finite = np.isfinite(refined).all(axis=(1, 2))
     ideal_corners = np.nan_to_num(refined)
+    line_cov = fit.line_cov.copy()
+    line_cov[:, 1, 1] += _phase_variance(quads).reshape(-1) * scale**2
     corner_cov = _corner_covariance(
         n_fit,
         ideal_corners,
-        fit.line_cov.reshape(-1, 4, 2, 2),
+        line_cov.reshape(-1, 4, 2, 2),
         fit.line_shared.reshape(-1, 4, 2, 6),
         fit.line_jpeg,
     )
@@ -1762,6 +1853,31 @@ def _fit_tags(
         )
         for i in range(len(quads))
     ]
+
+
+#: RMS (image pixels) of a side's fitted offset over its sub-pixel phase when the side lies
+#: along a pixel row or column and the image was filtered after its pixels integrated, as
+#: a camera's demosaicing and sharpening do and as data_synth's default blur does. The edge
+#: model blurs before the pixels integrate (a lens's blur), and a discrete filter of the
+#: integrated pixels moves the edge's profile periodically with where the edge falls in its
+#: pixel. On noise-free renders of a fronto 0.10 m tag along the pixel axes, 20 phases each:
+#: 0.014-0.019 px at blur 0.5-1.2 and cells of 4.5-7.5 px, against 0.004 px blurred before
+#: the pixels integrate; a tag turned by 2 deg sweeps the phases and 0.0014-0.004 px remain
+#: (:func:`_phase_variance`).
+PHASE_ERROR_PX = 0.016
+
+
+def _phase_variance(quads: FloatArray) -> FloatArray:
+    """(T, 4) each side's variance of offset (image pixels squared) from the sub-pixel phase
+    (``PHASE_ERROR_PX``). A side from p to q crosses ``n = min(|dx|, |dy|)`` pixel rows or
+    columns, and so sweeps n periods of that error, which its fit averages. A sinusoid's
+    mean over n periods from a random start has an RMS of ``|sin(pi n)| / (pi n)`` of its
+    own, whose square is ``1 / (2 pi^2 n^2)`` on average over n's fraction;
+    ``1 / (1 + 2 pi^2 n^2)`` joins that to 1 at n = 0."""
+    along = np.roll(quads, -1, axis=1) - quads
+    periods = np.abs(along).min(axis=2)
+    variance: FloatArray = PHASE_ERROR_PX**2 / (1.0 + 2.0 * (np.pi * periods) ** 2)
+    return variance
 
 
 def _neighbour_lines(normal: FloatArray, rho: FloatArray) -> FloatArray:

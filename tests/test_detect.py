@@ -1034,6 +1034,51 @@ def test_the_corner_covariance_moves_the_sides_together_with_their_shared_levels
     assert np.mean(apart) > 1.2 * np.mean(together), (together, apart)
 
 
+def test_the_corner_covariance_holds_the_sub_pixel_phase_of_sides_along_the_pixel_axes(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A side along a pixel row or column keeps one sub-pixel phase from end to end, and a
+    filter of the integrated pixels (data_synth's blur, a camera's demosaicing) moves it by
+    that phase's error, which no pixel's residual shows (``posekit.refine.PHASE_ERROR_PX``).
+    A fronto, unturned 0.10 m tag at 2 m (cells 4.5 px) at 16 sub-pixel places, blur 0.8,
+    noise 3: the corners' chi-square per degree of freedom against the truth was 1.08
+    measured, 4.27 without the phase's variance. Turned by 10 degrees its sides sweep the
+    phases, and the covariance hardly changes (0.69 with it and 0.70 without)."""
+    import posekit.refine
+    from data_synth.evaluate import corner_chi2, match_detections
+
+    views = []
+    for k in range(16):
+        shift = k / 16 * 2.0 / 900.0  # a sixteenth of a pixel each step, along x and y
+        for spin in (0.0, 10.0):
+            tag = tag_spec(
+                tag_id=3,
+                size=0.10,
+                distance=2.0,
+                tilt_deg=(0.0, 0.0),
+                spin_deg=spin,
+                offset=(shift, 0.37 * shift),
+            )
+            views.append((spin, *scene(tag, seed=k)))
+
+    def chi2(spin: float) -> float:
+        values = []
+        for turned, spec, image, truths in views:
+            if turned == spin:
+                camera = spec.camera_model()
+                found = posekit.detect(image, camera=camera, tag_size=0.10)
+                (match,) = match_detections(found, truths)[0]
+                assert match.detection is not None and match.detection.refined
+                values.append(corner_chi2(match, camera))
+        return float(np.mean(values))
+
+    with_phase = chi2(0.0), chi2(10.0)
+    monkeypatch.setattr(posekit.refine, "PHASE_ERROR_PX", 0.0)
+    without = chi2(0.0), chi2(10.0)
+    assert 0.6 < with_phase[0] < 1.6 and without[0] > 2.0, (with_phase, without)
+    assert with_phase[1] > 0.9 * without[1], (with_phase, without)
+
+
 def test_a_singular_matrix_leaves_the_other_edges_inverses_as_they_are_alone() -> None:
     """numpy inverts a stack of matrices or raises for all; the edge fit's covariances and
     pooled levels invert per matrix then, so that a degenerate edge batched with others
@@ -1112,8 +1157,12 @@ def test_edge_fit_covariance_holds_jpegs_rounding(monkeypatch: pytest.MonkeyPatc
     along the side, do not show it. posekit reads the image's quantisation back from its
     pixels (``posekit.jpeg``) and adds the rounding's covariance of the lines
     (``posekit.refine._jpeg_lines``). On the `jpeg` renders (quality 50-75) the corners'
-    chi-square per degree of freedom against the truth is 0.93 with it and 2.33 without
-    (20 scenes, seed 0, 54 tags)."""
+    chi-square per degree of freedom against the truth is 1.12 with it and 2.18 without
+    (20 scenes, seed 0, 54 tags). It was 0.815 while a large tag's covariance added the
+    rounding error of the noisy coefficients to its residuals', which hold the same noise,
+    and two tags with sides along the pixel rows, whose sub-pixel phase the covariance did
+    not hold (``posekit.refine.PHASE_ERROR_PX``), carried that mean (chi-square 6.6 and 3.2);
+    without them it was 0.70, and its median-based figure 0.60."""
     from data_synth.presets import make_scenes
     from data_synth.render import render_scene
     from posekit.jpeg import Quantisation
@@ -1122,7 +1171,7 @@ def test_edge_fit_covariance_holds_jpegs_rounding(monkeypatch: pytest.MonkeyPatc
     held = _refined_chi2_mean(scenes, whole_only=True)
     monkeypatch.setattr(Quantisation, "from_image", lambda gray: None)
     without = _refined_chi2_mean(scenes, whole_only=True)
-    assert 0.8 <= held <= 1.25 and without > 1.6, (held, without)
+    assert 0.8 <= held <= 1.25 and without > 1.6 * held, (held, without)
 
 
 def test_jpegs_rounding_is_taken_off_large_tags_sides(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -1160,10 +1209,13 @@ def test_jpegs_rounding_is_taken_off_large_tags_sides(monkeypatch: pytest.Monkey
 
 @pytest.mark.parametrize("step", [4.0, 16.0, 60.0])
 def test_jpegs_rounding_moments_are_the_sampled_ones(step: float) -> None:
-    """The mean and variance of ``Q round((c + n) / Q) - (c + n)`` over normal noise, from
-    the sawtooth's damped Fourier series (``posekit.refine._rounding_moments``), against
-    50 000 samples: little noise gives the rounding itself, noise of half a step or more none
-    on average and ``Q^2 / 12`` spread."""
+    """The mean and variance of a decoded coefficient's error against the noiseless one, ``Q
+    round((c + n) / Q) - c``, over normal noise, from the sawtooth's damped Fourier series
+    (``posekit.refine._rounding_moments``), against 50 000 samples: little noise gives the
+    rounding itself and next to no spread (the rounding takes the noise off again), noise of
+    half a step or more none on average and ``Q^2 / 12 + sigma^2`` spread. The rounding error
+    of ``c + n`` alone, which the covariance took until it held the noise too, has a spread
+    of about sigma^2 under little noise, which the decoded pixels do not have."""
     from posekit.refine import _rounding_moments
 
     rng = np.random.default_rng(5)
@@ -1172,9 +1224,46 @@ def test_jpegs_rounding_moments_are_the_sampled_ones(step: float) -> None:
     for sigma in (step / 20, step / 6, step / 2):
         mean, variance = _rounding_moments(c, steps, np.array([sigma]))
         n = rng.normal(0.0, sigma, (50_000, 1, 1, 1))
-        error = step * np.round((c + n) / step) - (c + n)
+        error = step * np.round((c + n) / step) - c
         np.testing.assert_allclose(mean, error.mean(axis=0), atol=0.02 * step)
         np.testing.assert_allclose(variance, error.var(axis=0), atol=0.01 * step**2)
     far, spread = _rounding_moments(c, steps, np.array([step]))
     np.testing.assert_allclose(far, 0.0, atol=1e-6 * step)
-    np.testing.assert_allclose(spread, step**2 / 12.0, rtol=1e-6)
+    np.testing.assert_allclose(spread, step**2 / 12.0 + step**2, rtol=1e-6)
+
+
+@pytest.mark.parametrize("quality", [50, 75])
+def test_the_noise_under_a_jpeg_is_read_from_its_residuals_and_its_rounding(
+    quality: int,
+) -> None:
+    """A decoded block's error holds the noise and the rounding together, and the rounding
+    takes noise off as well as adding error: the residuals' RMS is not the noise. Blocks of
+    blurred edges at every angle, noise of 3 grey levels, rounded at JPEG quality 50 and 75:
+    the sigma that :func:`posekit.refine._noise_before_rounding` reads from the decoded
+    error's RMS was 2.98 and 2.99, where the RMS itself is 4.24 and 3.26."""
+    from posekit.jpeg import _BLOCK_DCT, dct_blocks, ijg_table
+    from posekit.refine import _noise_before_rounding
+
+    rng = np.random.default_rng(2)
+    y, x = np.mgrid[0:8, 0:8] - 3.5
+    blocks = []
+    for angle in np.linspace(0.0, np.pi, 40, endpoint=False):
+        offset = rng.uniform(-3.0, 3.0)
+        distance = x * np.cos(angle) + y * np.sin(angle) - offset
+        blocks.append(40.0 + 170.0 / (1.0 + np.exp(-distance / 0.6)))
+    clean = np.array(blocks)
+    c = dct_blocks(clean - 128.0)
+    steps = np.broadcast_to(ijg_table(quality), c.shape)
+    noisy = dct_blocks(clean + rng.normal(0.0, 3.0, (200, *clean.shape)) - 128.0)
+    decoded = steps * np.round(noisy / steps)
+    error = (decoded - c).reshape(200, -1, 64) @ _BLOCK_DCT  # in pixels
+    rms = np.sqrt(np.mean(error**2))
+    read = _noise_before_rounding(
+        c,
+        steps,
+        np.zeros(len(c), dtype=np.intp),
+        np.array([rms]),
+        np.repeat(np.arange(len(c)), 64),
+        np.tile(np.arange(64), len(c)),
+    )[0]
+    assert abs(read - 3.0) < 0.1 and abs(rms - 3.0) > 2.0 * abs(read - 3.0), (read, rms)
