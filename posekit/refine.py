@@ -1260,8 +1260,8 @@ def _noise_before_rounding(
     error (:func:`_rounding_moments`) at its sides' pixels has a mean square of its residuals'
     ``rms`` (T,) squared. The residuals hold the noise and the rounding together, and
     rounding can take noise off as well as add error, so the RMS itself is not the noise: on
-    the ``jpeg`` renders (noise 3, quality 50-75) the sides' median RMS is 2.7-5.7, and this
-    reads 1.8-3.9. ``coefficients`` and ``steps`` (K, 8, 8) are the tags' modelled blocks'
+    the ``jpeg`` renders (noise 3, quality 50-75; 42 tags of 20 scenes) the sides' median
+    RMS is 2.8-5.8 (4.7 the median), and this reads 1.9-4.5 (3.2). ``coefficients`` and ``steps`` (K, 8, 8) are the tags' modelled blocks'
     (``tag`` (K,), sorted, each block's tag); the pixels are at ``pixel_place`` (P,) (row * 8
     + column) of the blocks ``pixel_block`` (P,). The mean square is taken at
     ``_NOISE_GRID`` fractions of the RMS over at most about ``_NOISE_BLOCKS`` blocks a tag,
@@ -1455,7 +1455,7 @@ def _fit_edges(
     # A plain tag's lines get the covariance of its decoded pixels' error from _jpeg_lines,
     # the noise and the rounding together; the residuals', which take that same error as
     # independent pixels', is not added to it.
-    line_cov *= np.where(modelled, 0.0, factor)[:, None, None]
+    line_cov *= np.where(modelled & (band.at is not None), 0.0, factor)[:, None, None]
     ok &= np.isfinite(line_cov).all(axis=(1, 2))
     alpha, rho_out = params[:, _ALPHA], params[:, _RHO] + (n * origin).sum(-1)
     line_jpeg = None
