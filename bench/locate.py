@@ -26,7 +26,7 @@ Run: ``.venv/bin/python bench/locate.py [--scenes 40] [--noise-renders 200] [--b
    an edge along a pixel row or column by up to 0.03 px with its sub-pixel phase
    (``data_synth.render``, "Blur"): an error the residuals do not show, which the corner
    covariance holds per side (``posekit.refine.PHASE_ERROR_PX``; without it 0.843 and 0.945
-   of 200 scenes, with it 0.939 and 0.955).
+   of 200 scenes, with it 0.934 and 0.955).
 """
 
 from __future__ import annotations

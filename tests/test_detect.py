@@ -1041,7 +1041,7 @@ def test_the_corner_covariance_holds_the_sub_pixel_phase_of_sides_along_the_pixe
     filter of the integrated pixels (data_synth's blur, a camera's demosaicing) moves it by
     that phase's error, which no pixel's residual shows (``posekit.refine.PHASE_ERROR_PX``).
     A fronto, unturned 0.10 m tag at 2 m (cells 4.5 px) at 16 sub-pixel places, blur 0.8,
-    noise 3: the corners' chi-square per degree of freedom against the truth was 1.08
+    noise 3: the corners' chi-square per degree of freedom against the truth was 1.09
     measured, 4.27 without the phase's variance. Turned by 10 degrees its sides sweep the
     phases, and the covariance hardly changes (0.69 with it and 0.70 without)."""
     import posekit.refine

@@ -57,7 +57,7 @@ def test_the_map_beats_its_initialisation_against_the_truth(room) -> None:
     (position, rotation), (p_init, r_init) = results["map"], results["initial"]
     assert position < 0.0025 and rotation < 0.08, results
     assert p_init / position > 3.0 and r_init / rotation > 2.5, results
-    # The corner covariances hold (0.98 measured; 1.12 before they held the sub-pixel phase
+    # The corner covariances hold (1.00 measured; 1.12 before they held the sub-pixel phase
     # of the wall tags' sides along the pixel rows, posekit.refine.PHASE_ERROR_PX).
     assert 0.8 < solution.chi2_dof < 1.25
     assert max(solution.residual_px.values()) < 0.3
