@@ -1261,9 +1261,10 @@ def _noise_before_rounding(
     ``rms`` (T,) squared. The residuals hold the noise and the rounding together, and
     rounding can take noise off as well as add error, so the RMS itself is not the noise: on
     the ``jpeg`` renders (noise 3, quality 50-75; 42 tags of 20 scenes) the sides' median
-    RMS is 2.8-5.8 (4.7 the median), and this reads 1.9-4.5 (3.2). ``coefficients`` and ``steps`` (K, 8, 8) are the tags' modelled blocks'
-    (``tag`` (K,), sorted, each block's tag); the pixels are at ``pixel_place`` (P,) (row * 8
-    + column) of the blocks ``pixel_block`` (P,). The mean square is taken at
+    RMS is 2.8-5.8 (4.7 the median), and this reads 1.9-4.5 (3.2). ``coefficients`` and
+    ``steps`` (K, 8, 8) are the tags' modelled blocks' (``tag`` (K,), sorted, each block's
+    tag); the pixels are at ``pixel_place`` (P,) (row * 8 + column) of the blocks
+    ``pixel_block`` (P,). The mean square is taken at
     ``_NOISE_GRID`` fractions of the RMS over at most about ``_NOISE_BLOCKS`` blocks a tag,
     spread along its sides, and interpolated."""
     first = np.searchsorted(tag, tag)  # each block's tag's first block
