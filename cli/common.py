@@ -60,7 +60,7 @@ def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
         "--decimate",
         type=float,
         help="AprilTag quad decimation: 1, 1.5, 2, 3, ... (default 2). "
-        "2 is 3x faster than 1 but loses small tags (sides under about 40 px); "
+        "2 is 1.5-2.5x faster than 1 but loses small tags (sides under about 40 px); "
         "see the README's 'Speed and recall'",
     )
     parser.add_argument(
