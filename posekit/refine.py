@@ -1096,7 +1096,8 @@ def _jpeg_lines(
     key = (edge.astype(np.int64) << 40) | (block_y.astype(np.int64) << 20) | block_x
     pieces, piece = np.unique(key, return_inverse=True)
     piece_edge = (pieces >> 40).astype(np.intp)
-    place = (piece * 64 + (at[:, 1] % 8) * 8 + at[:, 0] % 8) * 2
+    in_block = (at[:, 1] % 8) * 8 + at[:, 0] % 8  # each pixel's row * 8 + column in its block
+    place = (piece * 64 + in_block) * 2
     size = len(pieces) * 128
     weights_by_piece = np.bincount(place, g[:, 0], size) + np.bincount(place + 1, g[:, 1], size)
     # Each piece's DCT of its side's (angle, rho) weights, (R, 2, 64).
@@ -1135,9 +1136,8 @@ def _jpeg_lines(
         slot[modelled] = np.arange(len(modelled))
         pixel_block = slot[block[piece]]
         inside = pixel_block >= 0
-        place_in_block = ((at[:, 1] % 8) * 8 + at[:, 0] % 8)[inside]
         sigma = _noise_before_rounding(
-            coefficients, steps, k_tag, noise, pixel_block[inside], place_in_block
+            coefficients, steps, k_tag, noise, pixel_block[inside], in_block[inside]
         )
         mean, spread = _rounding_moments(coefficients, steps, sigma[k_tag])
         expected[modelled], variance[modelled] = mean.reshape(-1, 64), spread.reshape(-1, 64)
