@@ -5,6 +5,8 @@ Run: ``.venv/bin/python bench/accuracy.py [--presets standard,small,far] [--scen
 Rows, all in one run and on the same images:
 
 - ``posekit``: ``posekit.Detector`` with its defaults (the camera of the scene, the truth's sizes);
+- ``posekit sharp0``: the same with ``sharpening=0`` (no camera sharpening looked for or
+  fitted: the default's cost and gain from it);
 - ``posekit tmpl``: the same with ``refine="template"`` (small tags fitted whole);
 - ``posekit d1.5`` / ``posekit d1``: the same at ``decimate=1.5`` and ``1`` (``--decimate``);
 - ``library d2`` / ``library d1``: apriltag-python as its constructor builds it (one thread,
@@ -106,6 +108,7 @@ def bench_preset(preset: str, scenes: int, seed: int, passes: int) -> None:
         print(f"\n{preset}: families {families} are not AprilTag's; skipped")
         return
     posekit_default = detector_for(truths, camera)
+    posekit_plain = detector_for(truths, camera, sharpening=0)
     posekit_template = detector_for(truths, camera, refine="template")
     posekit_d15 = detector_for(truths, camera, decimate=1.5)
     posekit_d1 = detector_for(truths, camera, decimate=1.0)
@@ -122,6 +125,7 @@ def bench_preset(preset: str, scenes: int, seed: int, passes: int) -> None:
 
     runs: dict[str, Run] = {
         "posekit": posekit_default.detect,
+        "posekit sharp0": posekit_plain.detect,
         "posekit tmpl": posekit_template.detect,
         "posekit d1.5": posekit_d15.detect,
         "posekit d1": posekit_d1.detect,
@@ -154,7 +158,7 @@ def bench_preset(preset: str, scenes: int, seed: int, passes: int) -> None:
         f"{len(common)} found by every row"
     )
     print(
-        f"{'row':12s} {'recall':>7s} {'ghosts':>6s} {'corner':>7s} {'own':>7s} "
+        f"{'row':14s} {'recall':>7s} {'ghosts':>6s} {'corner':>7s} {'own':>7s} "
         f"{'rot':>7s} {'range':>7s} {'flips':>5s} {'chi2':>6s} {'chi2 med':>8s} {'ms':>6s} "
         f"{'x d2':>5s}"
     )
@@ -163,7 +167,7 @@ def bench_preset(preset: str, scenes: int, seed: int, passes: int) -> None:
         found = [m for m in matches if m.detection is not None]
         chi2 = [corner_chi2(m, camera) for m in found]
         print(
-            f"{name:12s} {len(found) / max(len(matches), 1):7.3f} {ghosts:6d} "
+            f"{name:14s} {len(found) / max(len(matches), 1):7.3f} {ghosts:6d} "
             f"{_median([e for m in shared for e in m.corner_errors]):7.4f} "
             f"{_median([e for m in found for e in m.corner_errors]):7.4f} "
             f"{_median([m.rotation_error_deg for m in shared]):7.4f} "
@@ -193,6 +197,7 @@ def bench_real(passes: int) -> None:
         return
     runs: dict[str, Run] = {
         "posekit": posekit.Detector().detect,
+        "posekit sharp0": posekit.Detector(sharpening=0).detect,
         "posekit tmpl": posekit.Detector(refine="template").detect,
         "posekit d1.5": posekit.Detector(decimate=1.5).detect,
         "posekit d1": posekit.Detector(decimate=1.0).detect,
@@ -215,7 +220,7 @@ def bench_real(passes: int) -> None:
         bare = timings["library d2"][1]
         print(f"\n{folder}: {len(images)} photos, {total} reference tags (library d1, hamming 0)")
         print(
-            f"{'row':12s} {'recall':>7s} {'extra':>6s} {'to published':>12s} "
+            f"{'row':14s} {'recall':>7s} {'extra':>6s} {'to published':>12s} "
             f"{'ms':>6s} {'x d2':>5s}"
         )
         for name, (outputs, seconds) in timings.items():
@@ -236,7 +241,7 @@ def bench_real(passes: int) -> None:
                         if near and min(near) < 3:
                             distances.append(min(near))
             print(
-                f"{name:12s} {hits / max(total, 1):7.3f} {extra:6d} "
+                f"{name:14s} {hits / max(total, 1):7.3f} {extra:6d} "
                 f"{_median(distances):12.3f} {seconds * 1e3:6.1f} {seconds / bare:5.2f}"
             )
     photos = sorted(REALDATA.glob("*/*.jpg")) + sorted(REALDATA.glob("*/*.png"))

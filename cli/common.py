@@ -108,6 +108,14 @@ def add_detector_arguments(parser: argparse.ArgumentParser) -> None:
         "%(default)g; inf: every tag, about ten times the time)",
     )
     parser.add_argument(
+        "--sharpening",
+        metavar="auto|AMOUNT",
+        help="how much the camera sharpened its images, as an unsharp mask's amount (halos "
+        "on both sides of each edge): auto (the default) finds it in each image and fits the "
+        "sharpened ones again with their halos; 0 looks for none (faster); see the README's "
+        "'Speed and recall'",
+    )
+    parser.add_argument(
         "--no-refine",
         action="store_true",
         help="the same as --refine none",
@@ -218,6 +226,8 @@ def detector_config(args: argparse.Namespace) -> DetectorConfig:
             options[key] = value
     if args.keep_misread:
         options["refuse_misread"] = False
+    if args.sharpening is not None:
+        options["sharpening"] = args.sharpening
     layout = Layout.from_file(args.layout) if args.layout else None
     if layout is not None and camera is None and args.fov is None:
         raise UsageError("--layout needs a camera: pass --camera FILE (or --fov DEGREES).")

@@ -20,7 +20,7 @@ from posekit.image import GrayImage, to_gray
 from posekit.jpeg import Quantisation
 from posekit.misread import finer_markers, unprinted
 from posekit.pose import estimate_pose
-from posekit.refine import refine_quads_many, straighten_corners
+from posekit.refine import MAX_SHARPENING, refine_quads_many, straighten_corners
 from posekit.template import TEMPLATE_MAX_CELL_PX, fit_templates, quad_cell_px
 from posekit.validation import check_positive
 
@@ -62,6 +62,22 @@ def _straightened(detections: list[Detection], camera: Camera) -> list[Detection
     return out
 
 
+def _sharpening(value: float | str) -> float | None:
+    """``Detector``'s ``sharpening``: None for "auto", else the amount, checked."""
+    if isinstance(value, str) and value.strip().lower() == "auto":
+        return None
+    try:
+        amount = float(value)
+    except (TypeError, ValueError):
+        amount = math.nan
+    if not 0.0 <= amount <= MAX_SHARPENING:
+        raise InvalidInputError(
+            f"Expected sharpening to be 'auto' or an amount from 0 to {MAX_SHARPENING:g}, got "
+            f"{value!r}."
+        )
+    return amount
+
+
 class Detector:
     """A reusable marker detector: backend, corner refinement and pose in one object.
 
@@ -98,6 +114,13 @@ class Detector:
         a marker of a finer family: a tag36h11 tag "decoded" as DICT_4X4_1000, say
         (:func:`posekit.misread.finer_markers`), or whose white paper is not flat, as a
         printed symbol's strokes are not (:func:`posekit.misread.unprinted`; default True).
+    sharpening : "auto" or float
+        With the edge fit: how much the camera sharpened its images, as the amount ``a`` of
+        an unsharp mask of 1 px (``image + a (image - blurred)``, which puts a halo on both
+        sides of a step). ``"auto"`` (the default) finds it in each image from a few of its
+        tags and fits the image's sides again with it where there is any
+        (``posekit.refine``, "Sharpening"); 0 fits no halos and looks for none (faster); an
+        amount fits every image with it.
     template_max_cell_px : float
         With ``refine="template"``: the tags fitted whole are those whose cells are under this
         (px, along the shortest side; default ``TEMPLATE_MAX_CELL_PX``, 6). ``inf`` fits every
@@ -122,6 +145,7 @@ class Detector:
         refine: bool | str = True,
         refuse_misread: bool = True,
         template_max_cell_px: float = TEMPLATE_MAX_CELL_PX,
+        sharpening: float | str = "auto",
         **options: Any,
     ) -> None:
         if isinstance(families, (str, Family)):
@@ -165,6 +189,8 @@ class Detector:
                 f"{template_max_cell_px!r}."
             )
         self.template_max_cell_px = limit
+        #: The camera's unsharp mask amount, or None to find it per image (``sharpening``).
+        self.sharpening = _sharpening(sharpening)
         self.refine = self.refine_mode != "none"
         self.refuse_misread = bool(refuse_misread)
         try:
@@ -299,7 +325,7 @@ class Detector:
                 Quantisation.from_image(f.gray) if ds else None
                 for f, ds in zip(found, batch, strict=True)
             ]
-            batch = self._refined(batch, found, quantisation)
+            batch, sharpening = self._refined(batch, found, quantisation)
             if isinstance(self._backend, AprilTagBackend):
                 batch = self._declined_again(batch, found)
             camera = self.camera
@@ -307,7 +333,8 @@ class Detector:
                 batch = [_straightened(ds, camera) for ds in batch]
             if self.refine_mode == "template":
                 batch = [
-                    self._template_fitted(ds, f.gray) for ds, f in zip(batch, found, strict=True)
+                    self._template_fitted(ds, f.gray, a)
+                    for ds, f, a in zip(batch, found, sharpening, strict=True)
                 ]
         return [self._posed(ds, f.camera) for ds, f in zip(batch, found, strict=True)]
 
@@ -316,9 +343,10 @@ class Detector:
         batch: list[list[Detection]],
         found: Sequence[Found],
         quantisation: Sequence[Quantisation | None],
-    ) -> list[list[Detection]]:
+    ) -> tuple[list[list[Detection]], list[float]]:
         """The edge fit of all images' tags in one batch: each tag with the fit's corners
-        where it took them, else as it was."""
+        where it took them, else as it was; and each image's sharpening as the fit found it
+        (``EdgeFit.sharpening``; 0 for an image with no tag)."""
         # One lens for the fit: only a given camera has distortion (fov cameras have none).
         fits = refine_quads_many(
             [f.gray for f in found],
@@ -327,8 +355,9 @@ class Detector:
             self.camera,
             cells=[[self._printed(d.family, d.id) for d in ds] for ds in batch],
             quantisation=quantisation,
+            sharpening=self.sharpening,
         )
-        return [
+        refined = [
             [
                 d.with_corners(fit.corners, refined=True, covariance=fit.covariance)
                 if fit.ok
@@ -336,6 +365,9 @@ class Detector:
                 for d, fit in zip(ds, image_fits, strict=True)
             ]
             for ds, image_fits in zip(batch, fits, strict=True)
+        ]
+        return refined, [
+            max((f.sharpening for f in image_fits), default=0.0) for image_fits in fits
         ]
 
     def _declined_again(
@@ -358,9 +390,12 @@ class Detector:
             out.append(kept)
         return out
 
-    def _template_fitted(self, detections: list[Detection], gray: GrayImage) -> list[Detection]:
-        """Small tags' corners from their whole printed image (``posekit.template``), where
-        that fit passes its checks; the others as they are."""
+    def _template_fitted(
+        self, detections: list[Detection], gray: GrayImage, sharpening: float = 0.0
+    ) -> list[Detection]:
+        """Small tags' corners from their whole printed image (``posekit.template``), with
+        the halos of the image's ``sharpening``, where that fit passes its checks; the
+        others as they are."""
         out = list(detections)
         picked: list[int] = []
         printed: list[npt.NDArray[np.bool_]] = []
@@ -376,7 +411,12 @@ class Detector:
         if not picked:
             return out
         fits = fit_templates(
-            gray, [detections[i].corners for i in picked], printed, widths, self.camera
+            gray,
+            [detections[i].corners for i in picked],
+            printed,
+            widths,
+            self.camera,
+            sharpening,
         )
         for i, fit in zip(picked, fits, strict=True):
             if fit.ok:

@@ -35,6 +35,13 @@ measured (Tobit's likelihood; in a JPEG, of the light the sensor clipped plus th
 rounding), so a white brighter than the sensor does not flatten the step and move the
 line. All sides of all tags in an image are fitted together, vectorised.
 
+Sharpening: a camera that sharpens its images (an unsharp mask, ``image + a (image -
+blurred)``) puts a halo on both sides of every step, which the model then holds
+(:class:`_Sharpening`): each step ``Phi(w)`` above becomes ``(1 + a) Phi(w) - a Phi(r w)``.
+The amount ``a`` is found for each image on two of its tags (:func:`_image_sharpening`), and
+an image found sharpened has its sides fitted again with it; one found not keeps the plain
+fit. ``Detector(sharpening=...)`` gives the amount instead, or 0 to look for none.
+
 Everything is in OpenCV's pixel convention (``docs/conventions.md``).
 """
 
@@ -43,7 +50,7 @@ from __future__ import annotations
 import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -153,6 +160,9 @@ class EdgeFit:
     #: (8, 8) covariance of (x0, y0, ..., x3, y3) in image pixels^2, from the fits' residuals;
     #: None when ok is False.
     covariance: FloatArray | None = None
+    #: The unsharp mask amount its image's sides were fitted with (0: none; the image's
+    #: camera's sharpening, ``refine_quads_many``).
+    sharpening: float = 0.0
 
 
 class _Band(NamedTuple):
@@ -429,10 +439,15 @@ class _Pixels(NamedTuple):
     #: The sides with pixels at their image's limit, fitted as censored there
     #: (:class:`_Censored`); None when no side has any.
     censored: _Censored | None = None
+    #: The camera's sharpening of the edges (:class:`_Sharpening`); None for none.
+    sharpening: _Sharpening | None = None
 
     def take(self, blocks: npt.NDArray[np.bool_]) -> _Pixels:
         near = None if self.near is None else _Neighbours(*(a[blocks] for a in self.near))
         censored = None if self.censored is None else self.censored.take(blocks)
+        sharpening = None
+        if self.sharpening is not None:
+            sharpening = _Sharpening(*(a[blocks] for a in self.sharpening))
         return _Pixels(
             self.mask[blocks],
             self.values[blocks],
@@ -442,7 +457,19 @@ class _Pixels(NamedTuple):
             near,
             None if self.widen is None else self.widen[blocks],
             censored,
+            sharpening,
         )
+
+
+class _Sharpening(NamedTuple):
+    """Per padded pixel, the unsharp mask a camera sharpened the image with: its ``amount``
+    ``a`` (its image's, :func:`_image_sharpening`) and its blur's ``reach`` squared (ideal
+    pixels^2, ``HALO_SIGMA_PX`` across the side). It makes each blurred step ``Phi(w)`` of
+    the model ``(1 + a) Phi(w) - a Phi(r w)``, ``r = s / sqrt(s^2 + reach^2)``: the step
+    overshoots on both sides, by the halo of the blur's difference from the image."""
+
+    amount: Float32Array
+    reach2: Float32Array
 
 
 class _Censored(NamedTuple):
@@ -552,6 +579,28 @@ class _Fit(NamedTuple):
     #: (T, 8, 8): the JPEG rounding's covariance of each tag's lines (:func:`_jpeg_lines`),
     #: None where no image in the fit was compressed.
     line_jpeg: FloatArray | None = None
+    #: (E,) each edge's cost at its end: the sum of its squared residuals and its censored
+    #: pixels' likelihood's (:func:`_censored`).
+    cost: FloatArray | None = None
+
+    def merged(self, other: _Fit, tags: npt.NDArray[np.bool_]) -> _Fit:
+        """This fit with the edges of ``tags`` (T,) replaced by ``other``'s, which holds
+        them alone, in order."""
+        edges = np.repeat(tags, 4)
+
+        def take(mine: Any, theirs: Any, rows: npt.NDArray[np.bool_]) -> Any:
+            if mine is None or theirs is None:
+                return mine
+            out = mine.copy()
+            out[rows] = theirs
+            return out
+
+        return _Fit(
+            *(
+                take(a, b, tags if name == "line_jpeg" else edges)
+                for name, a, b in zip(self._fields, self, other, strict=True)
+            )
+        )
 
 
 #: Parameters of the edge model, in this order.
@@ -612,14 +661,27 @@ def _evaluate(
     step = pb[:, _B0 : _B0 + 1] + pb[:, _B1 : _B1 + 1] * px.tau
     residual = px.values - pb[:, _A0 : _A0 + 1] - pb[:, _A1 : _A1 + 1] * px.tau
     near = None
+    if px.sharpening is not None:
+        a = px.sharpening.amount
+        r = s / np.sqrt(s * s + px.sharpening.reach2)
+
+        def profile(w: Float32Array, cdf_w: Float32Array) -> Float32Array:
+            out: Float32Array = cdf_w + a * (cdf_w - _gauss_cdf(r * w))
+            return out
+
+    else:
+
+        def profile(w: Float32Array, cdf_w: Float32Array) -> Float32Array:
+            return cdf_w
+
     if px.near is None:
-        residual -= step * cdf
+        residual -= step * profile(z, cdf)
     else:
         u = -z - px.near.depth / s
         v = z - px.near.reach / s
         near = _NearState(u, _gauss_cdf(u), v, _gauss_cdf(v))
-        residual -= step * (cdf + px.near.bits * near.cdf_u)
-        residual -= pb[:, _C : _C + 1] * px.near.outer * near.cdf_v
+        residual -= step * (profile(z, cdf) + px.near.bits * profile(u, near.cdf_u))
+        residual -= pb[:, _C : _C + 1] * px.near.outer * profile(v, near.cdf_v)
     residual *= px.mask
     squares = np.einsum("ij,ij->i", residual, residual, dtype=np.float64)
     live = None
@@ -699,14 +761,18 @@ def _jacobian(
     if px.widen is not None:  # d z / d rho is -1 / (s widen); d z / d s stays -z / s
         per_s = per_s / px.widen
     scale = (pb[:, _B0 : _B0 + 1] + pb[:, _B1 : _B1 + 1] * px.tau) * per_s
-    g = _gauss_pdf(state.z, state.cdf)
-    g *= scale
-    if px.near is None or state.near is None:
+    if px.sharpening is not None:
+        net = _sharpened_jacobian(pb, px, state, J, scale, per_s)
+    elif px.near is None or state.near is None:
+        g = _gauss_pdf(state.z, state.cdf)
+        g *= scale
         net = g
         np.multiply(state.cdf, px.mask, out=J[:, _B0])
         np.multiply(net, state.z, out=J[:, _S])
     else:
         near, at = px.near, state.near
+        g = _gauss_pdf(state.z, state.cdf)
+        g *= scale
         g_u = _gauss_pdf(at.u, at.cdf_u)
         g_u *= near.bits
         g_u *= scale
@@ -734,6 +800,55 @@ def _jacobian(
         J[:, _A0] = px.mask
         J[:, _A1] = px.tau
         J *= state.live[:, None, :]
+
+
+def _sharpened_jacobian(
+    pb: Float32Array,
+    px: _Pixels,
+    state: _State,
+    J: Float32Array,
+    scale: Float32Array,
+    per_s: Float32Array,
+) -> Float32Array:
+    """:func:`_jacobian`'s rows of the levels B0 and C and of the width (before its sign),
+    for a sharpened image (:class:`_Sharpening`), and the derivative ``net`` by the line's
+    distance. Each step ``P(w) = (1 + a) Phi(w) - a Phi(r w)`` of ``w = d / s``, ``r w = d /
+    sqrt(s^2 + reach^2)``, moves by ``(1 + a) phi(w) - a r phi(r w)`` per unit of ``w``, and
+    with the width ``s`` by ``-(w / s) ((1 + a) phi(w) - a r^3 phi(r w))``."""
+    assert px.sharpening is not None
+    a = px.sharpening.amount
+    s = np.maximum(pb[:, _S : _S + 1], _F(1e-3))
+    if px.widen is not None:
+        s = s * px.widen
+    r = s / np.sqrt(s * s + px.sharpening.reach2)
+
+    def parts(w: Float32Array, cdf: Float32Array) -> tuple[Float32Array, ...]:
+        pdf = _gauss_pdf(w, cdf)
+        rw = r * w
+        cdf_r = _gauss_cdf(rw)
+        pdf_r = _gauss_pdf(rw, cdf_r)
+        return (
+            cdf + a * (cdf - cdf_r),
+            (1 + a) * pdf - a * r * pdf_r,
+            (1 + a) * pdf - a * r * r * r * pdf_r,
+        )
+
+    P_z, slope_z, width_z = parts(state.z, state.cdf)
+    if px.near is None or state.near is None:
+        J[:, _B0] = P_z * px.mask
+        J[:, _S] = width_z * scale * state.z
+        net: Float32Array = slope_z * scale
+        return net
+    near, at = px.near, state.near
+    P_u, slope_u, width_u = parts(at.u, at.cdf_u)
+    P_v, slope_v, width_v = parts(at.v, at.cdf_v)
+    inner = near.bits * scale
+    outer = pb[:, _C : _C + 1] * near.outer * per_s
+    J[:, _B0] = (P_z + near.bits * P_u) * px.mask
+    J[:, _S] = width_z * scale * state.z + width_u * inner * at.u + width_v * outer * at.v
+    J[:, _C] = P_v * near.outer * px.mask
+    net = slope_z * scale - slope_u * inner + slope_v * outer  # z and v move with the line
+    return net
 
 
 def _gauss_newton(
@@ -1337,6 +1452,8 @@ def _fit_edges(
     sides: tuple[FloatArray, FloatArray] | None = None,
     stretch: FloatArray | None = None,
     jpeg: _Jpeg | None = None,
+    sharpening: FloatArray | None = None,
+    cost_only: bool = False,
 ) -> _Fit:
     """Batched fit of ``A(tau) + B(tau) Phi((n.x - rho) / s)`` to the pixels of E edges, with
     the neighbouring cells' steps where ``steps`` (per pixel ``bits, depth, outer, reach``,
@@ -1354,7 +1471,9 @@ def _fit_edges(
     over the band: ``s`` is the width at the side's middle. With ``jpeg`` (the edges four a
     tag, in a row), the images' JPEG compression: the lines' covariance from its rounding,
     and on tags ``jpeg.plain`` the rounding's expected shift taken off the lines
-    (:func:`_jpeg_lines`).
+    (:func:`_jpeg_lines`). With ``sharpening`` (E,), each edge's image's unsharp mask amount
+    (:class:`_Sharpening`), the steps have its halos. With ``cost_only`` only the fit's
+    ``cost`` is wanted: JPEG's share of the lines is not worked out.
     """
     n_edges = len(rho)
     layout = _Layout.of(band.edge, n_edges)
@@ -1378,6 +1497,11 @@ def _fit_edges(
         widen = layout.padded(np.clip(per_pixel, 0.5, 2.0))[1]
         widen[mask == 0.0] = 1.0
     px = _Pixels(mask, values, tau, x, y, near, widen)
+    if sharpening is not None:
+        _, amount, reach2 = layout.padded(
+            sharpening[band.edge], (HALO_SIGMA_PX * scale[band.edge]) ** 2
+        )
+        px = px._replace(sharpening=_Sharpening(amount, reach2))
     censored, clipped_sides, longer = _censored_pixels(band, jpeg, layout)
     px = px._replace(censored=censored)
     # The band's reach from its mean point, for the stop test.
@@ -1460,7 +1584,7 @@ def _fit_edges(
     ok &= np.isfinite(line_cov).all(axis=(1, 2))
     alpha, rho_out = params[:, _ALPHA], params[:, _RHO] + (n * origin).sum(-1)
     line_jpeg = None
-    if jpeg is not None and band.at is not None:
+    if jpeg is not None and band.at is not None and not cost_only:
         free = np.ones_like(params, dtype=bool)
         if pooled is not None:
             free[np.ix_(pooled, _LEVELS)] = False
@@ -1480,6 +1604,7 @@ def _fit_edges(
         line_cov,
         line_shared,
         line_jpeg,
+        cost,
     )
 
 
@@ -1681,6 +1806,7 @@ def refine_quads(
     camera: Camera | None = None,
     *,
     max_shift: float = MAX_SHIFT_PX,
+    sharpening: float | None = None,
 ) -> list[EdgeFit]:
     """Refine the corners of several tags at once by fitting their sides.
 
@@ -1695,13 +1821,18 @@ def refine_quads(
         With lens distortion, sides are fitted in undistorted coordinates.
     max_shift : float
         A fit that moves a corner further than this (pixels) is refused.
+    sharpening : float, optional
+        The amount of the unsharp mask the camera sharpened the image with (0 for none);
+        by default it is found in the image (:func:`refine_quads_many`).
 
     Returns
     -------
     list of EdgeFit
         One per tag; ``ok`` is False (and the input corners kept) where a side cannot be fitted.
     """
-    return refine_quads_many([gray], [corners], [width_at_border], camera, max_shift=max_shift)[0]
+    return refine_quads_many(
+        [gray], [corners], [width_at_border], camera, max_shift=max_shift, sharpening=sharpening
+    )[0]
 
 
 def refine_quads_many(
@@ -1713,6 +1844,7 @@ def refine_quads_many(
     max_shift: float = MAX_SHIFT_PX,
     cells: Sequence[Sequence[npt.ArrayLike | None]] | None = None,
     quantisation: Sequence[Quantisation | None] | None = None,
+    sharpening: float | None = None,
 ) -> list[list[EdgeFit]]:
     """:func:`refine_quads` for several images (one camera) in one fit, per image the same
     result: every side's fit runs on its own, so it does not depend on the others, but the
@@ -1725,7 +1857,9 @@ def refine_quads_many(
     ``MIN_CELL_PX``. ``quantisation``, per image, is its JPEG compression
     (``posekit.jpeg.Quantisation``) or None: the corners' covariance then holds the rounding's
     error, which moves a whole side, and tags with cells of ``JPEG_MODEL_CELL_PX`` or more
-    have its expected part taken off their sides (:func:`_jpeg_lines`)."""
+    have its expected part taken off their sides (:func:`_jpeg_lines`). ``sharpening`` is the
+    amount of the unsharp mask the camera sharpened its images with (:class:`_Sharpening`;
+    0 for none), or None to find it in each image (:func:`_image_sharpening`)."""
     quads_per_image = [np.asarray(c, dtype=np.float64).reshape(-1, 4, 2) for c in corners]
     sizes = [len(q) for q in quads_per_image]
     if sum(sizes) == 0:
@@ -1757,7 +1891,7 @@ def refine_quads_many(
             steps = np.stack([none if q is None else q.table for q in quantisation])
             plain = cell_px[fitted] >= JPEG_MODEL_CELL_PX
             jpeg = _Jpeg(grays, image, steps, plain, use_camera)
-        done = _fit_tags(grays, image, *subset, use_camera, max_shift, jpeg)
+        done = _fit_tags(grays, image, *subset, use_camera, max_shift, jpeg, sharpening)
         for i, fit in zip(fitted, done, strict=True):
             fits[i] = fit
     bounds = itertools.accumulate(sizes, initial=0)
@@ -1774,11 +1908,108 @@ def _fit_tags(
     use_camera: Camera | None,
     max_shift: float,
     jpeg: _Jpeg | None = None,
+    sharpening: float | None = None,
 ) -> list[EdgeFit]:
     """The edge fit of tags (T, 4, 2) in the images ``grays[image]`` (``image`` (T,), sorted),
     ``across`` cells from side to side, ``cell_px`` (T,) image pixels a cell along the
     shortest side, their cells where ``printed`` gives them, their images' JPEG compression
-    where ``jpeg`` gives it (:func:`_jpeg_lines`)."""
+    where ``jpeg`` gives it (:func:`_jpeg_lines`), with the halos of ``sharpening``: an
+    amount, or None for each image's own (:func:`_image_sharpening`; its sides are fitted
+    again with them where it has any)."""
+    tags = (grays, image, quads, across, cell_px, printed)
+    sides = _sides(*tags, use_camera)
+    amount = np.full(len(grays), 0.0 if sharpening is None else float(sharpening))
+    if sharpening is not None and sharpening > 0:
+        fit = sides.fit(jpeg, np.full(len(sides.rho), float(sharpening)))
+    else:
+        fit = sides.fit(jpeg)
+    if sharpening is None:
+        amount = _image_sharpening(fit, *tags, use_camera, jpeg)
+        sharp = amount[image] > 0
+        if sharp.all():
+            fit = sides.fit(jpeg, np.repeat(amount[image], 4))
+        elif sharp.any():
+            rows = np.flatnonzero(sharp)
+            again = _sides(*_tags_of(*tags, rows), use_camera).fit(
+                _jpeg_of(jpeg, rows), np.repeat(amount[image[rows]], 4)
+            )
+            fit = fit.merged(again, sharp)
+    scale = sides.scale
+    blur = (fit.blur / scale).reshape(-1, 4)  # image pixels
+    contrast = fit.contrast.reshape(-1, 4)
+    n_fit = fit.normal.reshape(-1, 4, 2)
+    refined = _intersect(n_fit, fit.rho.reshape(-1, 4))
+    # Near-parallel sides meet nowhere; judged here, before a lens map hides the NaN.
+    finite = np.isfinite(refined).all(axis=(1, 2))
+    ideal_corners = np.nan_to_num(refined)
+    line_cov = fit.line_cov.copy()
+    line_cov[:, 1, 1] += _phase_variance(quads).reshape(-1) * scale**2
+    corner_cov = _corner_covariance(
+        n_fit,
+        ideal_corners,
+        line_cov.reshape(-1, 4, 2, 2),
+        fit.line_shared.reshape(-1, 4, 2, 6),
+        fit.line_jpeg,
+    )
+    if use_camera is not None:
+        refined = use_camera.distort_points(ideal_corners)
+        J = corners_jacobian(use_camera.distort_points, ideal_corners)  # (T, 8, 8)
+        corner_cov = J @ corner_cov @ J.transpose(0, 2, 1)
+    shift = np.linalg.norm(refined - quads, axis=2).max(axis=1)
+    good = fit.ok.reshape(-1, 4).all(axis=1) & finite & (shift <= max_shift)
+    return [
+        EdgeFit(
+            refined[i].copy() if good[i] else quads[i].copy(),
+            bool(good[i]),
+            blur[i].copy(),
+            contrast[i].copy(),
+            float(shift[i]) if good[i] else 0.0,
+            corner_cov[i].copy() if good[i] else None,
+            float(amount[image[i]]),
+        )
+        for i in range(len(quads))
+    ]
+
+
+class _Sides(NamedTuple):
+    """:func:`_fit_edges`' inputs for the sides of some tags (:func:`_sides`)."""
+
+    band: _Band
+    normal: FloatArray
+    rho: FloatArray
+    scale: FloatArray
+    steps: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None
+    ends: tuple[FloatArray, FloatArray]
+    stretch: FloatArray | None
+
+    def fit(
+        self, jpeg: _Jpeg | None, sharpening: FloatArray | None = None, cost_only: bool = False
+    ) -> _Fit:
+        return _fit_edges(
+            self.band,
+            self.normal,
+            self.rho,
+            self.scale,
+            self.steps,
+            self.ends,
+            self.stretch,
+            jpeg,
+            sharpening,
+            cost_only,
+        )
+
+
+def _sides(
+    grays: Sequence[npt.NDArray[np.generic]],
+    image: npt.NDArray[np.intp],
+    quads: FloatArray,
+    across: FloatArray,
+    cell_px: FloatArray,
+    printed: Sequence[npt.NDArray[np.bool_] | None],
+    use_camera: Camera | None,
+) -> _Sides:
+    """The bands, start lines and neighbouring cells' steps of the tags' sides, for
+    :func:`_fit_edges`."""
     ideal = use_camera.undistort_points(quads) if use_camera is not None else quads
     # Band and blur are chosen in image pixels; the fit runs in ideal ones. ``scale``: ideal
     # pixels per image pixel across each side (1 without distortion; 3 and more at the rim
@@ -1820,40 +2051,123 @@ def _fit_tags(
     stretch = None
     if use_camera is not None and use_camera.has_distortion and STRETCH_BLUR:
         stretch = _stretch_model(quads, use_camera, normal)
-    fit = _fit_edges(band, normal, rho, scale, steps, (p, q), stretch, jpeg)
-    blur = (fit.blur / scale).reshape(-1, 4)  # image pixels
-    contrast = fit.contrast.reshape(-1, 4)
-    n_fit = fit.normal.reshape(-1, 4, 2)
-    refined = _intersect(n_fit, fit.rho.reshape(-1, 4))
-    # Near-parallel sides meet nowhere; judged here, before a lens map hides the NaN.
-    finite = np.isfinite(refined).all(axis=(1, 2))
-    ideal_corners = np.nan_to_num(refined)
-    line_cov = fit.line_cov.copy()
-    line_cov[:, 1, 1] += _phase_variance(quads).reshape(-1) * scale**2
-    corner_cov = _corner_covariance(
-        n_fit,
-        ideal_corners,
-        line_cov.reshape(-1, 4, 2, 2),
-        fit.line_shared.reshape(-1, 4, 2, 6),
-        fit.line_jpeg,
+    return _Sides(band, normal, rho, scale, steps, (p, q), stretch)
+
+
+#: The blur (image pixels) of the unsharp mask a camera is taken to sharpen with.
+HALO_SIGMA_PX = 1.0
+#: The largest unsharp mask amount a fit takes (``Detector``'s ``sharpening``).
+MAX_SHARPENING = 4.0
+#: The amounts of unsharp masking tried on an image's sample of tags, and how many tags (its
+#: first that the plain fit took) the sample holds.
+_SHARPENING_AMOUNTS = (1.0, 2.0)
+_SHARPENING_SAMPLE = 2
+#: The share of its plain fit's residual squares that the halos of an amount of 1 must take
+#: off an image's sample for the image to be taken as sharpened.
+SHARPENING_GAIN = 0.1
+
+
+def _tags_of(
+    grays: Sequence[npt.NDArray[np.generic]],
+    image: npt.NDArray[np.intp],
+    quads: FloatArray,
+    across: FloatArray,
+    cell_px: FloatArray,
+    printed: Sequence[npt.NDArray[np.bool_] | None],
+    rows: npt.NDArray[np.intp],
+) -> tuple[
+    Sequence[npt.NDArray[np.generic]],
+    npt.NDArray[np.intp],
+    FloatArray,
+    FloatArray,
+    FloatArray,
+    list[npt.NDArray[np.bool_] | None],
+]:
+    """:func:`_sides`' inputs (but the camera) for the tags ``rows`` (their images in
+    order), a tag as often as it is named."""
+    chosen = [printed[int(i)] for i in rows]
+    return grays, image[rows], quads[rows], across[rows], cell_px[rows], chosen
+
+
+def _jpeg_of(jpeg: _Jpeg | None, rows: npt.NDArray[np.intp]) -> _Jpeg | None:
+    """``jpeg`` for the tags ``rows``, as :func:`_tags_of`."""
+    if jpeg is None:
+        return None
+    return jpeg._replace(image=jpeg.image[rows], plain=jpeg.plain[rows])
+
+
+def _image_sharpening(
+    fit: _Fit,
+    grays: Sequence[npt.NDArray[np.generic]],
+    image: npt.NDArray[np.intp],
+    quads: FloatArray,
+    across: FloatArray,
+    cell_px: FloatArray,
+    printed: Sequence[npt.NDArray[np.bool_] | None],
+    use_camera: Camera | None,
+    jpeg: _Jpeg | None,
+) -> FloatArray:
+    """Each image's unsharp mask amount (n_images,), 0 where its camera did not sharpen it.
+
+    A camera's sharpening puts a halo on both sides of each step (:class:`_Sharpening`),
+    which the plain model cannot follow: a small tag's sides come out too far in or out
+    (their cells' steps' halos reach their band), and its covariance does not hold that.
+    The amount is the camera's, so it is found once for each image, on a sample of its tags
+    (the first ``_SHARPENING_SAMPLE`` that ``fit``, the plain one, took): their sides are
+    fitted again (:func:`_fit_edges`) with the halos of each of ``_SHARPENING_AMOUNTS``, all
+    in one batch. An image whose halos of an amount of 1 take ``SHARPENING_GAIN`` or more
+    of the plain fit's residual squares off is sharpened, by the amount at the vertex of
+    the parabola through the least squares and its neighbours. The squares are compared at
+    the same parameters (the amount is not fitted, so it takes no freedom) and over the
+    same sides."""
+    n_images = len(grays)
+    amount = np.zeros(n_images)
+    ok = fit.ok.reshape(-1, 4).all(axis=1)
+    assert fit.cost is not None
+    rank = np.zeros(len(image), dtype=np.intp)
+    for i in np.unique(image):
+        mine = np.flatnonzero((image == i) & ok)
+        rank[mine] = np.arange(len(mine))
+    sample = np.flatnonzero(ok & (rank < _SHARPENING_SAMPLE))
+    if not len(sample):
+        return amount
+    levels = np.array(_SHARPENING_AMOUNTS)
+    # Each sampled tag once per amount, next to each other (the images stay in order).
+    rows = np.repeat(sample, len(levels))
+    sides = _sides(*_tags_of(grays, image, quads, across, cell_px, printed, rows), use_camera)
+    tried = sides.fit(
+        _jpeg_of(jpeg, rows), np.repeat(np.tile(levels, len(sample)), 4), cost_only=True
     )
-    if use_camera is not None:
-        refined = use_camera.distort_points(ideal_corners)
-        J = corners_jacobian(use_camera.distort_points, ideal_corners)  # (T, 8, 8)
-        corner_cov = J @ corner_cov @ J.transpose(0, 2, 1)
-    shift = np.linalg.norm(refined - quads, axis=2).max(axis=1)
-    good = fit.ok.reshape(-1, 4).all(axis=1) & finite & (shift <= max_shift)
-    return [
-        EdgeFit(
-            refined[i].copy() if good[i] else quads[i].copy(),
-            bool(good[i]),
-            blur[i].copy(),
-            contrast[i].copy(),
-            float(shift[i]) if good[i] else 0.0,
-            corner_cov[i].copy() if good[i] else None,
-        )
-        for i in range(len(quads))
-    ]
+    assert tried.cost is not None
+    took = tried.ok.reshape(-1, len(levels), 4).all(axis=2)
+    # (sample, 1 + amounts): each sampled tag's squares, plain first.
+    table = np.concatenate(
+        [
+            fit.cost.reshape(-1, 4).sum(axis=1)[sample, None],
+            np.where(took, tried.cost.reshape(-1, len(levels), 4).sum(axis=2), np.nan),
+        ],
+        axis=1,
+    )
+    grid = np.concatenate([[0.0], levels])
+    usable = np.isfinite(table).all(axis=1)
+    sample_image = image[sample]
+    unit = int(np.flatnonzero(grid == 1.0)[0])
+    for i in np.unique(sample_image[usable]):
+        total = table[usable & (sample_image == i)].sum(axis=0)
+        # (A noise-free render's plain fit can leave no squares at all.)
+        if not total[0] > 0 or 1.0 - total[unit] / total[0] < SHARPENING_GAIN:
+            continue
+        best = int(np.argmin(total))
+        if 0 < best < len(grid) - 1:
+            # The vertex of the parabola through the least squares and its neighbours.
+            c_lo, c_mid, c_hi = total[best - 1 : best + 2]
+            curvature = c_lo - 2.0 * c_mid + c_hi
+            step = grid[best] - grid[best - 1]
+            vertex = grid[best] + 0.5 * step * (c_lo - c_hi) / max(curvature, 1e-12)
+            amount[i] = np.clip(vertex, grid[best - 1], grid[best + 1])
+        else:
+            amount[i] = grid[best]
+    return amount
 
 
 #: RMS (image pixels) of a side's fitted offset over its sub-pixel phase when the side lies

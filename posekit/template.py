@@ -51,6 +51,7 @@ from posekit.camera import Camera, corners_jacobian
 from posekit.errors import InvalidInputError
 from posekit.refine import (
     _CLIPPED_AT,
+    HALO_SIGMA_PX,
     MAX_CORRELATION,
     _gauss_cdf,
     _inverse,
@@ -288,7 +289,11 @@ class _Batch:
 
 
 def _evaluate(
-    params: FloatArray, px: _Batch, derivatives: bool, active: npt.NDArray[np.bool_] | None = None
+    params: FloatArray,
+    px: _Batch,
+    derivatives: bool,
+    active: npt.NDArray[np.bool_] | None = None,
+    sharpening: float = 0.0,
 ) -> tuple[FloatArray, Float32Array | None]:
     """``_model`` over the batch's chunks: residuals (P,) and the Jacobian (P, 15); with
     ``active`` (K,), only over chunks holding an active tag (the others' rows are zero)."""
@@ -298,7 +303,7 @@ def _evaluate(
     for part, chunk in px.chunks:
         if active is not None and not active[chunk.tag[0] : chunk.tag[-1] + 1].any():
             continue
-        r, j = _model(params, H, chunk, derivatives)
+        r, j = _model(params, H, chunk, derivatives, sharpening)
         residual[part] = r
         if J is not None:
             J[part] = j
@@ -346,12 +351,72 @@ def _frame(
     return cells_per_px, rho, motion.astype(np.float32)
 
 
+def _printed_image(
+    within: FloatArray,
+    blur: FloatArray,
+    cells_per_px: FloatArray,
+    local: Float32Array,
+    shear: Float32Array,
+    derivatives: bool,
+) -> tuple[Float32Array, tuple[Float32Array, Float32Array, Float32Array] | None]:
+    """``T`` (P,) at pixels ``within`` (P, 2) of their cells (u, v), their cells' neighbourhood
+    ``local`` (5, 5, P) printed, under a blur of ``blur`` (P,) px; with ``derivatives``, its
+    derivatives by u, by v and by the blur."""
+    # z at the edges around each pixel's cell, per axis: (2, 2 * _REACH + 2, P), clipped
+    # where the blurred step is flat (and float32's exp would underflow slowly).
+    s_cells = (blur[:, None] * cells_per_px).T.astype(np.float32)[:, None, :]
+    z = within.T.astype(np.float32)[:, None, :] - _LOCAL[None, :, None]
+    z /= s_cells
+    np.clip(z, _F(-_Z_FLAT), _F(_Z_FLAT), out=z)
+    pdf = z * z
+    pdf *= _F(-0.5)
+    np.exp(pdf, out=pdf)
+    pdf *= _F(_INV_SQRT_2PI)
+    terms = len(shear) - 1
+    # The series' functions at the edges: F_0 = Phi, F_k = phi He_{k-1} (k >= 1), and one
+    # more for the derivatives: dF_0/dz = F_1, dF_k/dz = -F_{k+1}.
+    hermite = [np.ones_like(z), z]
+    for k in range(2, terms + 1):
+        hermite.append(z * hermite[-1] - (k - 1) * hermite[-2])
+    F = [_gauss_cdf(z)] + [pdf * he for he in hermite[: terms + 1]]
+    T = np.zeros(len(within), np.float32)
+    parts = []
+    for k in range(terms + 1):
+        box = F[k][:, :-1] - F[k][:, 1:]  # (2, 5, P): the term's cells along u, and along v
+        along_v = np.einsum("ijp,jp->ip", local, box[0])  # summed over u
+        T += shear[k] * np.einsum("ip,ip->p", along_v, box[1])
+        parts.append((box, along_v))
+    if not derivatives:
+        return T, None
+    dT_du = np.zeros(len(within), np.float32)
+    dT_dv = np.zeros(len(within), np.float32)
+    dT_ds = np.zeros(len(within), np.float32)
+    for k, (box, along_v) in enumerate(parts):
+        dF = F[1] if k == 0 else -F[k + 1]  # dF_k / dz at the edges
+        d_box = dF[:, :-1] - dF[:, 1:]
+        dF = dF * z
+        s_box = dF[:, 1:] - dF[:, :-1]  # d box / d s, times s: dz/ds = -z/s
+        along_u = np.einsum("ijp,ip->jp", local, box[1])  # summed over v
+        c = shear[k]
+        dT_du += c * np.einsum("jp,jp->p", along_u, d_box[0])
+        dT_dv += c * np.einsum("ip,ip->p", along_v, d_box[1])
+        dT_ds += c * (
+            np.einsum("jp,jp->p", along_u, s_box[0]) + np.einsum("ip,ip->p", along_v, s_box[1])
+        )
+    dT_du /= s_cells[0, 0]
+    dT_dv /= s_cells[1, 0]
+    dT_ds /= blur.astype(np.float32)
+    return T, (dT_du, dT_dv, dT_ds)
+
+
 def _model(
-    params: FloatArray, H: FloatArray, px: _Chunk, derivatives: bool
+    params: FloatArray, H: FloatArray, px: _Chunk, derivatives: bool, sharpening: float = 0.0
 ) -> tuple[FloatArray, Float32Array | None]:
     """The residuals ``values - I(x)`` (P,) for the tags' parameters (K, 15), whose maps to
     their squares are ``H`` (K, 3, 3; ``_to_square``), and, with
-    ``derivatives``, the model's Jacobian (P, 15) by each pixel's tag's parameters.
+    ``derivatives``, the model's Jacobian (P, 15) by each pixel's tag's parameters. With
+    ``sharpening`` (the image's unsharp mask amount ``a``, ``posekit.refine``), the printed
+    image is ``(1 + a) T(s) - a T(sqrt(s^2 + h^2))``, ``h`` = ``HALO_SIGMA_PX``: its halos.
 
     The blur's scale in cells, ``rho`` and the pixels' motion with the corners are the
     start's (``_frame``): over the fit's sub-pixel moves they change by well under 1 %, which
@@ -368,31 +433,15 @@ def _model(
         base.astype(np.intp) + px.origin[:, None], _REACH, px.cells.shape[1] - 1 - _REACH
     )
     blur = params[tag, _S]
-    # z at the edges around each pixel's cell, per axis: (2, 2 * _REACH + 2, P), clipped
-    # where the blurred step is flat (and float32's exp would underflow slowly).
-    s_cells = (blur[:, None] * px.cells_per_px).T.astype(np.float32)[:, None, :]
-    z = (q - base).T.astype(np.float32)[:, None, :] - _LOCAL[None, :, None]
-    z /= s_cells
-    np.clip(z, _F(-_Z_FLAT), _F(_Z_FLAT), out=z)
-    pdf = z * z
-    pdf *= _F(-0.5)
-    np.exp(pdf, out=pdf)
-    pdf *= _F(_INV_SQRT_2PI)
-    terms = len(px.shear) - 1
-    # The series' functions at the edges: F_0 = Phi, F_k = phi He_{k-1} (k >= 1), and one
-    # more for the derivatives: dF_0/dz = F_1, dF_k/dz = -F_{k+1}.
-    hermite = [np.ones_like(z), z]
-    for k in range(2, terms + 1):
-        hermite.append(z * hermite[-1] - (k - 1) * hermite[-2])
-    F = [_gauss_cdf(z)] + [pdf * he for he in hermite[: terms + 1]]
     local = px.neighbourhoods(index)  # (5, 5, P), [v, u]
-    T = np.zeros(len(q), np.float32)
-    parts = []
-    for k in range(terms + 1):
-        box = F[k][:, :-1] - F[k][:, 1:]  # (2, 5, P): the term's cells along u, and along v
-        along_v = np.einsum("ijp,jp->ip", local, box[0])  # summed over u
-        T += px.shear[k] * np.einsum("ip,ip->p", along_v, box[1])
-        parts.append((box, along_v))
+    T, parts = _printed_image(q - base, blur, px.cells_per_px, local, px.shear, derivatives)
+    if sharpening > 0:
+        # The camera's unsharp mask: (1 + a) T(s) - a T(sqrt(s^2 + h^2)).
+        wide = np.sqrt(blur * blur + HALO_SIGMA_PX**2)
+        T_wide, parts_wide = _printed_image(
+            q - base, wide, px.cells_per_px, local, px.shear, derivatives
+        )
+        T = _F(1.0 + sharpening) * T - _F(sharpening) * T_wide
     T64 = T.astype(np.float64)
     contrast = np.empty(len(q))
     level = np.empty(len(q))
@@ -408,24 +457,16 @@ def _model(
         residual = residual * live
     if not derivatives:
         return residual, None
-    dT_du = np.zeros(len(q), np.float32)
-    dT_dv = np.zeros(len(q), np.float32)
-    dT_ds = np.zeros(len(q), np.float32)
-    for k, (box, along_v) in enumerate(parts):
-        dF = F[1] if k == 0 else -F[k + 1]  # dF_k / dz at the edges
-        d_box = dF[:, :-1] - dF[:, 1:]
-        dF = dF * z
-        s_box = dF[:, 1:] - dF[:, :-1]  # d box / d s, times s: dz/ds = -z/s
-        along_u = np.einsum("ijp,ip->jp", local, box[1])  # summed over v
-        c = px.shear[k]
-        dT_du += c * np.einsum("jp,jp->p", along_u, d_box[0])
-        dT_dv += c * np.einsum("ip,ip->p", along_v, d_box[1])
-        dT_ds += c * (
-            np.einsum("jp,jp->p", along_u, s_box[0]) + np.einsum("ip,ip->p", along_v, s_box[1])
-        )
-    dT_du /= s_cells[0, 0]
-    dT_dv /= s_cells[1, 0]
-    dT_ds /= blur.astype(np.float32)
+    assert parts is not None
+    dT_du, dT_dv, dT_ds = parts
+    if sharpening > 0:
+        assert parts_wide is not None
+        wide_du, wide_dv, wide_ds = parts_wide
+        keep, take = _F(1.0 + sharpening), _F(sharpening)
+        dT_du = keep * dT_du - take * wide_du
+        dT_dv = keep * dT_dv - take * wide_dv
+        # The wide blur moves with s by s / wide.
+        dT_ds = keep * dT_ds - take * wide_ds * (blur / wide).astype(np.float32)
     scale = contrast.astype(np.float32)
     J = np.empty((len(q), _N), np.float32)
     np.multiply(dT_du[:, None], px.motion[:, 0], out=J[:, :8])
@@ -581,6 +622,7 @@ def fit_templates(
     cells: Sequence[npt.NDArray[np.bool_]],
     width_at_border: Sequence[int],
     camera: Camera | None = None,
+    sharpening: float = 0.0,
 ) -> list[TemplateFit]:
     """Fit decoded tags' printed images to their pixels, all in one batch (the module
     docstring).
@@ -597,6 +639,9 @@ def fit_templates(
         Cells across each black border.
     camera : Camera, optional
         With distortion, the fit is done on undistorted pixel centres.
+    sharpening : float
+        The unsharp mask amount the camera sharpened the image with (``posekit.refine``;
+        ``EdgeFit.sharpening``): the printed image is fitted with its halos.
 
     Returns
     -------
@@ -626,13 +671,13 @@ def fit_templates(
     params[:, :8] = ideal
     params[:, _S] = START_BLUR_PX
     # The levels from a linear fit under the start's template, per tag.
-    residual, J = _evaluate(params, px, derivatives=True)
+    residual, J = _evaluate(params, px, True, None, sharpening)
     assert J is not None
     JtJ, Jtr = _normal_matrices(px, J, px.values)
     rows = [_A, _B, _GX, _GY, _BX, _BY]
     sub = JtJ[:, rows][:, :, rows] + 1e-9 * np.eye(len(rows))
     params[:, rows] = np.linalg.solve(sub, Jtr[:, rows][:, :, None])[:, :, 0]
-    residual, J = _evaluate(params, px, derivatives=True)
+    residual, J = _evaluate(params, px, True, None, sharpening)
     assert J is not None
     cost = px.per_tag(residual**2)
     damping = np.full(K, 1e-3)
@@ -652,7 +697,7 @@ def fit_templates(
             break
         step[done] = 0.0
         trial = params + step
-        trial_residual, _ = _evaluate(trial, px, derivatives=False, active=~done)
+        trial_residual, _ = _evaluate(trial, px, False, ~done, sharpening)
         trial_cost = px.per_tag(trial_residual**2)
         in_range = (trial[:, _S] > 0.5 * BLUR_RANGE_PX[0]) & (trial[:, _S] < 2 * BLUR_RANGE_PX[1])
         better = (trial_cost < cost) & in_range & ~done & np.isfinite(trial_cost)
@@ -672,7 +717,7 @@ def fit_templates(
             break
         refresh = better & ~done & (moved > REFRESH_PX)
         if refresh.any():
-            _, fresh = _evaluate(params, px, derivatives=True, active=refresh)
+            _, fresh = _evaluate(params, px, True, refresh, sharpening)
             assert fresh is not None
             J = np.where(refresh[px.tag][:, None], fresh, J)
             JtJ = np.where(refresh[:, None, None], _normal_matrices(px, J, residual)[0], JtJ)
@@ -721,6 +766,7 @@ def fit_template(
     cells: npt.NDArray[np.bool_],
     width_at_border: int,
     camera: Camera | None = None,
+    sharpening: float = 0.0,
 ) -> TemplateFit:
     """:func:`fit_templates` for one tag.
 
@@ -734,9 +780,11 @@ def fit_template(
     width_at_border : int
         Cells across the black border.
     camera : Camera, optional
+    sharpening : float
+        As :func:`fit_templates`'.
 
     Returns
     -------
     TemplateFit
     """
-    return fit_templates(gray, [corners], [cells], [width_at_border], camera)[0]
+    return fit_templates(gray, [corners], [cells], [width_at_border], camera, sharpening)[0]

@@ -204,6 +204,7 @@ def test_a_corrupt_image_among_good_ones_fails_alone(dataset: Path, tmp_path: Pa
         (("--camera", "missing.yaml"), "missing.yaml"),
         (("--camera", "bad.yaml"), "bad.yaml"),
         (("--camera", "camera.yaml", "--sizes", "sizes.yaml"), "sizes.yaml"),
+        (("--sharpening", "sharp"), "Expected sharpening to be 'auto' or an amount"),
     ],
 )
 def test_configuration_errors_exit_2_with_one_line(

@@ -1267,3 +1267,127 @@ def test_the_noise_under_a_jpeg_is_read_from_its_residuals_and_its_rounding(
         np.tile(np.arange(64), len(c)),
     )[0]
     assert abs(read - 3.0) < 0.1 and abs(rms - 3.0) > 2.0 * abs(read - 3.0), (read, rms)
+
+
+def test_the_sharpened_edge_models_derivatives_are_its_own() -> None:
+    """The edge model with a camera's halos (``posekit.refine._Sharpening``: each step
+    ``(1 + a) Phi(w) - a Phi(r w)``), with the data cells' and the quiet zone's steps and a
+    lens's stretch of the width, has the Jacobian its values have: central differences of
+    ``_evaluate`` agree with ``_jacobian`` to 1 % of each parameter's largest derivative."""
+    from posekit import refine
+
+    rng = np.random.default_rng(4)
+    edge = np.repeat(np.arange(2), 90)
+    layout = refine._Layout.of(edge, 2)
+    n = len(edge)
+    x, y = rng.uniform(-3.0, 3.0, n), rng.uniform(-8.0, 8.0, n)
+    tau = y / 8.0
+    bits, depth = rng.uniform(0.0, 1.0, n), np.full(n, 3.2)
+    outer, reach = (rng.uniform(size=n) < 0.5).astype(float), np.full(n, 3.0)
+    widen = 1.0 + 0.1 * tau
+    mask, values, tau_p, x_p, y_p = layout.padded(rng.uniform(20.0, 230.0, n), tau, x, y)
+    _, bits_p, depth_p, outer_p, reach_p, widen_p, amount, reach2 = layout.padded(
+        bits, depth, outer, reach, widen, np.full(n, 1.3), np.full(n, 1.0)
+    )
+    px = refine._Pixels(
+        mask,
+        values,
+        tau_p,
+        x_p,
+        y_p,
+        refine._Neighbours(bits_p, depth_p, outer_p, reach_p),
+        np.where(mask > 0, widen_p, 1.0).astype(np.float32),
+        sharpening=refine._Sharpening(amount, reach2),
+    )
+    params = np.array(
+        [
+            [0.05, 0.3, 40.0, 2.0, 150.0, -5.0, 0.7, -60.0],
+            [-0.1, -0.2, 30.0, -3.0, 170.0, 4.0, 0.5, 40.0],
+        ]
+    )
+    state = refine._evaluate(params, layout.owner, layout.first_block, px)
+    J = np.zeros((len(layout.owner), refine._N, refine._BLOCK), np.float32)
+    J[:, refine._A0], J[:, refine._A1] = px.mask, px.tau
+    refine._jacobian(params, layout.owner, px, state, J)
+    for k, h in enumerate((1e-3, 1e-3, 1e-2, 1e-2, 1e-2, 1e-2, 1e-3, 1e-2)):
+        moved = []
+        for sign in (1.0, -1.0):
+            shifted = params.copy()
+            shifted[:, k] += sign * h
+            moved.append(refine._evaluate(shifted, layout.owner, layout.first_block, px).residual)
+        numeric = -(moved[0].astype(np.float64) - moved[1]) / (2.0 * h)
+        scale = np.abs(numeric).max()
+        assert np.abs(J[:, k] - numeric).max() <= 0.01 * scale, k
+
+
+def test_a_cameras_sharpening_is_found_and_its_halos_fitted(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A camera's sharpening puts a halo on both sides of each step, which a small tag's
+    band holds for its cells' steps too: fitted without them, a tag of the `photo` renders
+    (halos of 4-17 % of the step) comes out too large or too small, by up to 0.1 px a corner,
+    and its covariance does not hold it. posekit finds each image's amount on two of its tags
+    (``posekit.refine._image_sharpening``) and fits the sharpened images' sides again with
+    their halos. On these 20 `photo` scenes it finds 15 of the 17 with refined tags sharpened
+    (amounts 1.0-2.0), and the corner error median goes from 0.032 to 0.028 px, its 95th
+    percentile from 0.112 to 0.052 px, and the corners' chi-square per degree of freedom from
+    1.80 to 1.06."""
+    from data_synth.evaluate import corner_chi2, detector_for, match_detections
+    from data_synth.presets import make_scenes
+    from data_synth.render import render_scene
+    from posekit import refine
+
+    scenes = [(render_scene(spec), spec) for spec in make_scenes("photo", 20, seed=0)]
+    amounts: list[float] = []
+    found = refine._image_sharpening
+
+    def spied(*args: object) -> npt.NDArray[np.float64]:
+        out = found(*args)  # type: ignore[arg-type]
+        amounts.extend(out.tolist())
+        return out
+
+    def measured() -> tuple[float, float, float]:
+        errors, chi2 = [], []
+        for (image, truths), spec in scenes:
+            camera = spec.camera.to_camera(spec.width, spec.height)
+            for m in match_detections(detector_for(truths, camera).detect(image), truths)[0]:
+                d = m.detection
+                if d is not None and d.refined and m.truth.visible_fraction >= 1:
+                    errors.append(float(np.sqrt(np.mean(np.square(m.corner_errors)))))
+                    chi2.append(corner_chi2(m, camera))
+        assert len(errors) >= 40
+        return float(np.median(errors)), float(np.percentile(errors, 95)), float(np.nanmean(chi2))
+
+    monkeypatch.setattr(refine, "_image_sharpening", spied)
+    median, p95, chi2 = measured()
+    assert sum(a > 0.5 for a in amounts) >= 15 and max(amounts) <= 2.0, amounts
+    monkeypatch.setattr(refine, "_image_sharpening", lambda *args: np.zeros(1))
+    plain = measured()
+    assert median < 0.92 * plain[0] and p95 < 0.6 * plain[1], (median, p95, plain)
+    assert 0.8 <= chi2 <= 1.25 and plain[2] > 1.5, (chi2, plain)
+
+
+@pytest.mark.parametrize("preset", ["standard", "jpeg", "small", "noisy"])
+def test_an_image_its_camera_did_not_sharpen_keeps_its_plain_fit(preset: str) -> None:
+    """JPEG's ringing and noise look a little like halos to the fit, but an amount of 1 takes
+    2-3.4 % of the plain fit's squares off an unsharpened JPEG's sample (nothing off a raw
+    image's; ``SHARPENING_GAIN`` is 10 %), against 18-42 % off a sharpened one: on these
+    renders the default finds no sharpening, and its corners are the plain fit's."""
+    from data_synth.evaluate import detector_for
+    from data_synth.presets import make_scenes
+    from data_synth.render import render_scene
+
+    for spec in make_scenes(preset, 6, seed=3):
+        image, truths = render_scene(spec)
+        camera = spec.camera_model()
+        found = detector_for(truths, camera).detect(image)
+        plain = detector_for(truths, camera, sharpening=0).detect(image)
+        assert [d.corners.tolist() for d in found] == [d.corners.tolist() for d in plain]
+
+
+def test_a_sharpening_amount_is_checked() -> None:
+    for bad in ("sharp", -0.5, float("nan"), 5.0, None):
+        with pytest.raises(InvalidInputError, match="sharpening"):
+            Detector(sharpening=bad)  # type: ignore[arg-type]
+    assert Detector(sharpening="auto").sharpening is None
+    assert Detector(sharpening="1.5").sharpening == 1.5
