@@ -402,14 +402,16 @@ def test_edge_fit_at_the_rim_of_a_fisheye_image() -> None:
     assert np.linalg.norm(after.corners - expected.corners, axis=1).max() < 0.2
 
 
-@pytest.mark.parametrize("preset", ["standard", "distorted"])
-def test_detect_many_gives_what_detect_gives_image_by_image(preset: str) -> None:
+@pytest.mark.parametrize(("preset", "count"), [("standard", 5), ("distorted", 5), ("photo", 8)])
+def test_detect_many_gives_what_detect_gives_image_by_image(preset: str, count: int) -> None:
     """Each side's fit stops on its own convergence, so batching images (as ``posekit detect``
-    does, four per task) changes no corner: the same numbers, not merely close ones."""
+    does, four per task) changes no corner: the same numbers, not merely close ones. Each
+    image's sharpening is found on its own tags (`photo`: some images are found sharpened,
+    some not, so a batch refits some of its tags only)."""
     from data_synth.dataset import dataset_specs
     from data_synth.render import render_scene
 
-    specs = dataset_specs(preset, 5, 3)
+    specs = dataset_specs(preset, count, 3)
     images = [render_scene(spec)[0] for spec in specs]
     detector = Detector(camera=specs[0].camera_model(), tag_size=0.16)
     batched = detector.detect_many(images)
