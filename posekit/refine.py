@@ -2114,10 +2114,11 @@ def _image_sharpening(
     (their cells' steps' halos reach their band), and its covariance does not hold that.
     The amount is the camera's, so it is found once for each image, on a sample of its tags
     (the first ``_SHARPENING_SAMPLE`` that ``fit``, the plain one, took): their sides are
-    fitted again (:func:`_fit_edges`) with the halos of each of ``_SHARPENING_AMOUNTS``, all
-    in one batch. An image whose halos of an amount of 1 take ``SHARPENING_GAIN`` or more
-    of the plain fit's residual squares off is sharpened, by the amount at the vertex of
-    the parabola through the least squares and its neighbours. The squares are compared at
+    fitted again (:func:`_fit_edges`) with the halos of the first of ``_SHARPENING_AMOUNTS``,
+    all images' in one batch. An image whose halos of that amount take ``SHARPENING_GAIN``
+    or more of the plain fit's residual squares off is sharpened; its sample is fitted with
+    the other amounts too, and its amount is the vertex of the parabola through the least
+    squares and its neighbours. The squares are compared at
     the same parameters (the amount is not fitted, so it takes no freedom) and over the
     same sides."""
     n_images = len(grays)
@@ -2131,32 +2132,41 @@ def _image_sharpening(
     sample = np.flatnonzero(ok & (rank < _SHARPENING_SAMPLE))
     if not len(sample):
         return amount
-    levels = np.array(_SHARPENING_AMOUNTS)
-    # Each sampled tag once per amount, next to each other (the images stay in order).
-    rows = np.repeat(sample, len(levels))
-    sides = _sides(*_tags_of(grays, image, quads, across, cell_px, printed, rows), use_camera)
-    tried = sides.fit(
-        _jpeg_of(jpeg, rows), np.repeat(np.tile(levels, len(sample)), 4), cost_only=True
-    )
-    assert tried.cost is not None
-    took = tried.ok.reshape(-1, len(levels), 4).all(axis=2)
-    # (sample, 1 + amounts): each sampled tag's squares, plain first.
-    table = np.concatenate(
-        [
-            fit.cost.reshape(-1, 4).sum(axis=1)[sample, None],
-            np.where(took, tried.cost.reshape(-1, len(levels), 4).sum(axis=2), np.nan),
-        ],
-        axis=1,
-    )
-    grid = np.concatenate([[0.0], levels])
-    usable = np.isfinite(table).all(axis=1)
+    grid = np.array((0.0, *_SHARPENING_AMOUNTS))
+    # (sample, amounts): each sampled tag's squares, the plain fit's first.
+    table = np.full((len(sample), len(grid)), np.nan)
+    table[:, 0] = fit.cost.reshape(-1, 4).sum(axis=1)[sample]
+
+    def tried(picked: npt.NDArray[np.bool_], levels: npt.NDArray[np.intp]) -> None:
+        """The squares of the ``picked`` sampled tags with each of the halos ``grid[levels]``
+        (each tag once per amount, next to each other: the images stay in order)."""
+        rows = np.repeat(sample[picked], len(levels))
+        inputs = _tags_of(grays, image, quads, across, cell_px, printed, rows)
+        amounts = np.repeat(np.tile(grid[levels], picked.sum()), 4)
+        probe = _sides(*inputs, use_camera).fit(_jpeg_of(jpeg, rows), amounts, cost_only=True)
+        assert probe.cost is not None
+        took = probe.ok.reshape(-1, len(levels), 4).all(axis=2)
+        squares = probe.cost.reshape(-1, len(levels), 4).sum(axis=2)
+        table[np.ix_(picked, levels)] = np.where(took, squares, np.nan)
+
+    # The first amount on every image's sample; the others on the images it finds sharpened.
+    tried(np.ones(len(sample), dtype=bool), np.array([1]))
     sample_image = image[sample]
-    unit = int(np.flatnonzero(grid == 1.0)[0])
-    for i in np.unique(sample_image[usable]):
-        total = table[usable & (sample_image == i)].sum(axis=0)
+    sharp = []
+    for i in np.unique(sample_image):
+        mine = (sample_image == i) & np.isfinite(table[:, :2]).all(axis=1)
+        plain, halos = table[mine, :2].sum(axis=0)
         # (A noise-free render's plain fit can leave no squares at all.)
-        if not total[0] > 0 or 1.0 - total[unit] / total[0] < SHARPENING_GAIN:
+        if plain > 0 and 1.0 - halos / plain >= SHARPENING_GAIN:
+            sharp.append(i)
+    if not sharp:
+        return amount
+    tried(np.isin(sample_image, sharp), np.arange(2, len(grid)))
+    usable = np.isfinite(table).all(axis=1)
+    for i in sharp:
+        if not (usable & (sample_image == i)).any():
             continue
+        total = table[usable & (sample_image == i)].sum(axis=0)
         best = int(np.argmin(total))
         if 0 < best < len(grid) - 1:
             # The vertex of the parabola through the least squares and its neighbours.
