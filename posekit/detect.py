@@ -67,7 +67,7 @@ def _sharpening(value: float | str) -> float | None:
     if isinstance(value, str) and value.strip().lower() == "auto":
         return None
     try:
-        amount = float(value)
+        amount = math.nan if isinstance(value, (bool, np.bool_)) else float(value)
     except (TypeError, ValueError):
         amount = math.nan
     if not 0.0 <= amount <= MAX_SHARPENING:
@@ -345,8 +345,8 @@ class Detector:
         quantisation: Sequence[Quantisation | None],
     ) -> tuple[list[list[Detection]], list[float]]:
         """The edge fit of all images' tags in one batch: each tag with the fit's corners
-        where it took them, else as it was; and each image's sharpening as the fit found it
-        (``EdgeFit.sharpening``; 0 for an image with no tag)."""
+        where it took them, else as it was; and each image's sharpening: the given amount,
+        or as the fit found it (``EdgeFit.sharpening``; 0 for an image with no tag fitted)."""
         # One lens for the fit: only a given camera has distortion (fov cameras have none).
         fits = refine_quads_many(
             [f.gray for f in found],
@@ -366,6 +366,8 @@ class Detector:
             ]
             for ds, image_fits in zip(batch, fits, strict=True)
         ]
+        if self.sharpening is not None:
+            return refined, [self.sharpening] * len(fits)
         return refined, [
             max((f.sharpening for f in image_fits), default=0.0) for image_fits in fits
         ]

@@ -1388,7 +1388,7 @@ def test_an_image_its_camera_did_not_sharpen_keeps_its_plain_fit(preset: str) ->
 
 
 def test_a_sharpening_amount_is_checked() -> None:
-    for bad in ("sharp", -0.5, float("nan"), 5.0, None):
+    for bad in ("sharp", -0.5, float("nan"), 5.0, None, True):
         with pytest.raises(InvalidInputError, match="sharpening"):
             Detector(sharpening=bad)  # type: ignore[arg-type]
     assert Detector(sharpening="auto").sharpening is None
