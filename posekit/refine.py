@@ -583,24 +583,33 @@ class _Fit(NamedTuple):
     #: pixels' likelihood's (:func:`_censored`).
     cost: FloatArray | None = None
 
-    def merged(self, other: _Fit, tags: npt.NDArray[np.bool_]) -> _Fit:
-        """This fit with the edges of ``tags`` (T,) replaced by ``other``'s, which holds
-        them alone, in order."""
+    def taken(self, tags: npt.NDArray[np.bool_]) -> _Fit:
+        """The fit of the ``tags`` (T,) alone."""
         edges = np.repeat(tags, 4)
 
-        def take(mine: Any, theirs: Any, rows: npt.NDArray[np.bool_]) -> Any:
-            if mine is None or theirs is None:
-                return mine
-            out = mine.copy()
-            out[rows] = theirs
+        def take(name: str, a: Any) -> Any:
+            return None if a is None else a[tags if name == "line_jpeg" else edges]
+
+        return _Fit(*(take(name, a) for name, a in zip(_Fit._fields, self, strict=True)))
+
+    @staticmethod
+    def gathered(parts: Sequence[tuple[npt.NDArray[np.intp], _Fit]], n_tags: int) -> _Fit:
+        """The fit of ``n_tags`` tags from ``parts``: each the fit of some tags (their
+        indices, in order), together every tag once."""
+
+        def gather(name: str) -> Any:
+            pieces = [getattr(fit, name) for _, fit in parts]
+            if any(piece is None for piece in pieces):
+                return None
+            per_tag = name == "line_jpeg"
+            out = np.empty((n_tags * (1 if per_tag else 4), *pieces[0].shape[1:]))
+            out = out.astype(pieces[0].dtype)
+            for (tags, _), piece in zip(parts, pieces, strict=True):
+                rows = tags if per_tag else (4 * tags[:, None] + np.arange(4)).reshape(-1)
+                out[rows] = piece
             return out
 
-        return _Fit(
-            *(
-                take(a, b, tags if name == "line_jpeg" else edges)
-                for name, a, b in zip(self._fields, self, other, strict=True)
-            )
-        )
+        return _Fit(*(gather(name) for name in _Fit._fields))
 
 
 #: Parameters of the edge model, in this order.
@@ -1917,24 +1926,25 @@ def _fit_tags(
     amount, or None for each image's own (:func:`_image_sharpening`; its sides are fitted
     again with them where it has any)."""
     tags = (grays, image, quads, across, cell_px, printed)
-    sides = _sides(*tags, use_camera)
-    amount = np.full(len(grays), 0.0 if sharpening is None else float(sharpening))
-    if sharpening is not None and sharpening > 0:
-        fit = sides.fit(jpeg, np.full(len(sides.rho), float(sharpening)))
-    else:
-        fit = sides.fit(jpeg)
+    done: list[tuple[npt.NDArray[np.intp], _Fit]] = []
     if sharpening is None:
-        amount = _image_sharpening(fit, *tags, use_camera, jpeg)
-        sharp = amount[image] > 0
-        if sharp.all():
-            fit = sides.fit(jpeg, np.repeat(amount[image], 4))
-        elif sharp.any():
-            rows = np.flatnonzero(sharp)
-            again = _sides(*_tags_of(*tags, rows), use_camera).fit(
-                _jpeg_of(jpeg, rows), np.repeat(amount[image[rows]], 4)
-            )
-            fit = fit.merged(again, sharp)
-    scale = sides.scale
+        amount, done = _image_sharpening(*tags, use_camera, jpeg)
+    else:
+        amount = np.full(len(grays), float(sharpening))
+    # The tags still to fit: the unsharpened images' with the plain model, the others' with
+    # their halos (an image's tags all in its sharpening sample already have their plain fit).
+    left = np.ones(len(image), dtype=bool)
+    for rows, _ in done:
+        left[rows] = False
+    sharp = amount[image] > 0
+    for group in (left & ~sharp, left & sharp):
+        rows = np.flatnonzero(group)
+        if len(rows):
+            halos = np.repeat(amount[image[rows]], 4) if sharp[rows[0]] else None
+            inputs = tags if len(rows) == len(image) else _tags_of(*tags, rows)
+            done.append((rows, _sides(*inputs, use_camera).fit(_jpeg_of(jpeg, rows), halos)))
+    fit = done[0][1] if len(done) == 1 else _Fit.gathered(done, len(image))
+    scale = _scale_across(quads, use_camera).reshape(-1)
     blur = (fit.blur / scale).reshape(-1, 4)  # image pixels
     contrast = fit.contrast.reshape(-1, 4)
     n_fit = fit.normal.reshape(-1, 4, 2)
@@ -2097,7 +2107,6 @@ def _jpeg_of(jpeg: _Jpeg | None, rows: npt.NDArray[np.intp]) -> _Jpeg | None:
 
 
 def _image_sharpening(
-    fit: _Fit,
     grays: Sequence[npt.NDArray[np.generic]],
     image: npt.NDArray[np.intp],
     quads: FloatArray,
@@ -2106,36 +2115,42 @@ def _image_sharpening(
     printed: Sequence[npt.NDArray[np.bool_] | None],
     use_camera: Camera | None,
     jpeg: _Jpeg | None,
-) -> FloatArray:
-    """Each image's unsharp mask amount (n_images,), 0 where its camera did not sharpen it.
+) -> tuple[FloatArray, list[tuple[npt.NDArray[np.intp], _Fit]]]:
+    """Each image's unsharp mask amount (n_images,), 0 where its camera did not sharpen it,
+    and the plain fit of the tags of the unsharpened images whose tags are all in the
+    sample (their indices and their fit; none, or one such pair).
 
     A camera's sharpening puts a halo on both sides of each step (:class:`_Sharpening`),
     which the plain model cannot follow: a small tag's sides come out too far in or out
     (their cells' steps' halos reach their band), and its covariance does not hold that.
     The amount is the camera's, so it is found once for each image, on a sample of its tags
-    (the first ``_SHARPENING_SAMPLE`` that ``fit``, the plain one, took): their sides are
-    fitted again (:func:`_fit_edges`) with the halos of the first of ``_SHARPENING_AMOUNTS``,
-    all images' in one batch. An image whose halos of that amount take ``SHARPENING_GAIN``
-    or more of the plain fit's residual squares off is sharpened; its sample is fitted with
-    the other amounts too, and its amount is the vertex of the parabola through the least
-    squares and its neighbours. The squares are compared at
-    the same parameters (the amount is not fitted, so it takes no freedom) and over the
-    same sides."""
+    (its first ``_SHARPENING_SAMPLE``): their sides are fitted (:func:`_fit_edges`) without
+    halos and with those of the first of ``_SHARPENING_AMOUNTS``, all images' in one batch.
+    An image whose halos of that amount take ``SHARPENING_GAIN`` or more of the plain fit's
+    residual squares off is sharpened; its sample is fitted with the other amounts too,
+    and its amount is the vertex of the parabola through the least squares and its
+    neighbours. The squares are compared at the same parameters (the amount is not fitted,
+    so it takes no freedom) and over the same sides: a sampled tag counts where every
+    amount's fit took it."""
     n_images = len(grays)
     amount = np.zeros(n_images)
-    ok = fit.ok.reshape(-1, 4).all(axis=1)
-    assert fit.cost is not None
+    reused: list[tuple[npt.NDArray[np.intp], _Fit]] = []
     rank = np.zeros(len(image), dtype=np.intp)
     for i in np.unique(image):
-        mine = np.flatnonzero((image == i) & ok)
+        mine = np.flatnonzero(image == i)
         rank[mine] = np.arange(len(mine))
-    sample = np.flatnonzero(ok & (rank < _SHARPENING_SAMPLE))
+    sample = np.flatnonzero(rank < _SHARPENING_SAMPLE)
     if not len(sample):
-        return amount
+        return amount, reused
     grid = np.array((0.0, *_SHARPENING_AMOUNTS))
-    # (sample, amounts): each sampled tag's squares, the plain fit's first.
+    # (sample, amounts): each sampled tag's squares; the plain fit's is the one the image
+    # keeps where all its tags are sampled and it is not sharpened.
     table = np.full((len(sample), len(grid)), np.nan)
-    table[:, 0] = fit.cost.reshape(-1, 4).sum(axis=1)[sample]
+    plain = _sides(*_tags_of(grays, image, quads, across, cell_px, printed, sample), use_camera)
+    plain_fit = plain.fit(_jpeg_of(jpeg, sample))
+    assert plain_fit.cost is not None
+    took = plain_fit.ok.reshape(-1, 4).all(axis=1)
+    table[:, 0] = np.where(took, plain_fit.cost.reshape(-1, 4).sum(axis=1), np.nan)
 
     def tried(picked: npt.NDArray[np.bool_], levels: npt.NDArray[np.intp]) -> None:
         """The squares of the ``picked`` sampled tags with each of the halos ``grid[levels]``
@@ -2155,12 +2170,16 @@ def _image_sharpening(
     sharp = []
     for i in np.unique(sample_image):
         mine = (sample_image == i) & np.isfinite(table[:, :2]).all(axis=1)
-        plain, halos = table[mine, :2].sum(axis=0)
+        squares, halos = table[mine, :2].sum(axis=0)
         # (A noise-free render's plain fit can leave no squares at all.)
-        if plain > 0 and 1.0 - halos / plain >= SHARPENING_GAIN:
+        if squares > 0 and 1.0 - halos / squares >= SHARPENING_GAIN:
             sharp.append(i)
+    counts = np.bincount(image, minlength=n_images)
+    whole = (counts[sample_image] <= _SHARPENING_SAMPLE) & ~np.isin(sample_image, sharp)
+    if whole.any():
+        reused.append((sample[whole], plain_fit.taken(whole)))
     if not sharp:
-        return amount
+        return amount, reused
     tried(np.isin(sample_image, sharp), np.arange(2, len(grid)))
     usable = np.isfinite(table).all(axis=1)
     for i in sharp:
@@ -2177,7 +2196,7 @@ def _image_sharpening(
             amount[i] = np.clip(vertex, grid[best - 1], grid[best + 1])
         else:
             amount[i] = grid[best]
-    return amount
+    return amount, reused
 
 
 #: RMS (image pixels) of a side's fitted offset over its sub-pixel phase when the side lies

@@ -1343,9 +1343,9 @@ def test_a_cameras_sharpening_is_found_and_its_halos_fitted(
     amounts: list[float] = []
     found = refine._image_sharpening
 
-    def spied(*args: object) -> npt.NDArray[np.float64]:
+    def spied(*args: object) -> tuple[npt.NDArray[np.float64], list]:
         out = found(*args)  # type: ignore[arg-type]
-        amounts.extend(out.tolist())
+        amounts.extend(out[0].tolist())
         return out
 
     def measured() -> tuple[float, float, float]:
@@ -1363,7 +1363,7 @@ def test_a_cameras_sharpening_is_found_and_its_halos_fitted(
     monkeypatch.setattr(refine, "_image_sharpening", spied)
     median, p95, chi2 = measured()
     assert sum(a > 0.5 for a in amounts) >= 15 and max(amounts) <= 2.0, amounts
-    monkeypatch.setattr(refine, "_image_sharpening", lambda *args: np.zeros(1))
+    monkeypatch.setattr(refine, "_image_sharpening", lambda *args: (np.zeros(1), []))
     plain = measured()
     assert median < 0.92 * plain[0] and p95 < 0.6 * plain[1], (median, p95, plain)
     assert 0.8 <= chi2 <= 1.25 and plain[2] > 1.5, (chi2, plain)
