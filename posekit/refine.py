@@ -39,8 +39,8 @@ Sharpening: a camera that sharpens its images (an unsharp mask, ``image + a (ima
 blurred)``) puts a halo on both sides of every step, which the model then holds
 (:class:`_Sharpening`): each step ``Phi(w)`` above becomes ``(1 + a) Phi(w) - a Phi(r w)``.
 The amount ``a`` is found for each image on two of its tags (:func:`_image_sharpening`), and
-an image found sharpened has its sides fitted again with it; one found not keeps the plain
-fit. ``Detector(sharpening=...)`` gives the amount instead, or 0 to look for none.
+an image found sharpened has its sides fitted with it; one found not has the plain fit.
+``Detector(sharpening=...)`` gives the amount instead, or 0 to look for none.
 
 Everything is in OpenCV's pixel convention (``docs/conventions.md``).
 """
@@ -1923,12 +1923,12 @@ def _fit_tags(
     ``across`` cells from side to side, ``cell_px`` (T,) image pixels a cell along the
     shortest side, their cells where ``printed`` gives them, their images' JPEG compression
     where ``jpeg`` gives it (:func:`_jpeg_lines`), with the halos of ``sharpening``: an
-    amount, or None for each image's own (:func:`_image_sharpening`; its sides are fitted
-    again with them where it has any)."""
-    tags = (grays, image, quads, across, cell_px, printed)
+    amount, or None for each image's own (:func:`_image_sharpening`; an image found not
+    sharpened is fitted with the plain model)."""
+    tags = _Tags(grays, image, quads, across, cell_px, printed)
     done: list[tuple[npt.NDArray[np.intp], _Fit]] = []
     if sharpening is None:
-        amount, done = _image_sharpening(*tags, use_camera, jpeg)
+        amount, done = _image_sharpening(tags, use_camera, jpeg)
     else:
         amount = np.full(len(grays), float(sharpening))
     # The tags still to fit: the unsharpened images' with the plain model, the others' with
@@ -1941,8 +1941,8 @@ def _fit_tags(
         rows = np.flatnonzero(group)
         if len(rows):
             halos = np.repeat(amount[image[rows]], 4) if sharp[rows[0]] else None
-            inputs = tags if len(rows) == len(image) else _tags_of(*tags, rows)
-            done.append((rows, _sides(*inputs, use_camera).fit(_jpeg_of(jpeg, rows), halos)))
+            fitted = _sides(tags.taken(rows), use_camera).fit(_jpeg_of(jpeg, rows), halos)
+            done.append((rows, fitted))
     fit = done[0][1] if len(done) == 1 else _Fit.gathered(done, len(image))
     scale = _scale_across(quads, use_camera).reshape(-1)
     blur = (fit.blur / scale).reshape(-1, 4)  # image pixels
@@ -1981,6 +1981,31 @@ def _fit_tags(
     ]
 
 
+class _Tags(NamedTuple):
+    """The tags of a fit (T of them) and their images, as :func:`_fit_tags` takes them."""
+
+    grays: Sequence[npt.NDArray[np.generic]]
+    image: npt.NDArray[np.intp]  # (T,) sorted
+    quads: FloatArray
+    across: FloatArray
+    cell_px: FloatArray
+    printed: Sequence[npt.NDArray[np.bool_] | None]
+
+    def taken(self, rows: npt.NDArray[np.intp]) -> _Tags:
+        """The tags ``rows`` (their images in order), a tag as often as it is named."""
+        if len(rows) == len(self.image) and (rows == np.arange(len(rows))).all():
+            return self
+        chosen = [self.printed[int(i)] for i in rows]
+        return _Tags(
+            self.grays,
+            self.image[rows],
+            self.quads[rows],
+            self.across[rows],
+            self.cell_px[rows],
+            chosen,
+        )
+
+
 class _Sides(NamedTuple):
     """:func:`_fit_edges`' inputs for the sides of some tags (:func:`_sides`)."""
 
@@ -2009,17 +2034,10 @@ class _Sides(NamedTuple):
         )
 
 
-def _sides(
-    grays: Sequence[npt.NDArray[np.generic]],
-    image: npt.NDArray[np.intp],
-    quads: FloatArray,
-    across: FloatArray,
-    cell_px: FloatArray,
-    printed: Sequence[npt.NDArray[np.bool_] | None],
-    use_camera: Camera | None,
-) -> _Sides:
+def _sides(tags: _Tags, use_camera: Camera | None) -> _Sides:
     """The bands, start lines and neighbouring cells' steps of the tags' sides, for
     :func:`_fit_edges`."""
+    grays, image, quads, across, cell_px, printed = tags
     ideal = use_camera.undistort_points(quads) if use_camera is not None else quads
     # Band and blur are chosen in image pixels; the fit runs in ideal ones. ``scale``: ideal
     # pixels per image pixel across each side (1 without distortion; 3 and more at the rim
@@ -2069,7 +2087,7 @@ HALO_SIGMA_PX = 1.0
 #: The largest unsharp mask amount a fit takes (``Detector``'s ``sharpening``).
 MAX_SHARPENING = 4.0
 #: The amounts of unsharp masking tried on an image's sample of tags, and how many tags (its
-#: first that the plain fit took) the sample holds.
+#: first) the sample holds.
 _SHARPENING_AMOUNTS = (1.0, 2.0)
 _SHARPENING_SAMPLE = 2
 #: The share of its plain fit's residual squares that the halos of an amount of 1 must take
@@ -2077,44 +2095,15 @@ _SHARPENING_SAMPLE = 2
 SHARPENING_GAIN = 0.1
 
 
-def _tags_of(
-    grays: Sequence[npt.NDArray[np.generic]],
-    image: npt.NDArray[np.intp],
-    quads: FloatArray,
-    across: FloatArray,
-    cell_px: FloatArray,
-    printed: Sequence[npt.NDArray[np.bool_] | None],
-    rows: npt.NDArray[np.intp],
-) -> tuple[
-    Sequence[npt.NDArray[np.generic]],
-    npt.NDArray[np.intp],
-    FloatArray,
-    FloatArray,
-    FloatArray,
-    list[npt.NDArray[np.bool_] | None],
-]:
-    """:func:`_sides`' inputs (but the camera) for the tags ``rows`` (their images in
-    order), a tag as often as it is named."""
-    chosen = [printed[int(i)] for i in rows]
-    return grays, image[rows], quads[rows], across[rows], cell_px[rows], chosen
-
-
 def _jpeg_of(jpeg: _Jpeg | None, rows: npt.NDArray[np.intp]) -> _Jpeg | None:
-    """``jpeg`` for the tags ``rows``, as :func:`_tags_of`."""
+    """``jpeg`` for the tags ``rows``, as :meth:`_Tags.taken`."""
     if jpeg is None:
         return None
     return jpeg._replace(image=jpeg.image[rows], plain=jpeg.plain[rows])
 
 
 def _image_sharpening(
-    grays: Sequence[npt.NDArray[np.generic]],
-    image: npt.NDArray[np.intp],
-    quads: FloatArray,
-    across: FloatArray,
-    cell_px: FloatArray,
-    printed: Sequence[npt.NDArray[np.bool_] | None],
-    use_camera: Camera | None,
-    jpeg: _Jpeg | None,
+    tags: _Tags, use_camera: Camera | None, jpeg: _Jpeg | None
 ) -> tuple[FloatArray, list[tuple[npt.NDArray[np.intp], _Fit]]]:
     """Each image's unsharp mask amount (n_images,), 0 where its camera did not sharpen it,
     and the plain fit of the tags of the unsharpened images whose tags are all in the
@@ -2132,7 +2121,8 @@ def _image_sharpening(
     neighbours. The squares are compared at the same parameters (the amount is not fitted,
     so it takes no freedom) and over the same sides: a sampled tag counts where every
     amount's fit took it."""
-    n_images = len(grays)
+    image = tags.image
+    n_images = len(tags.grays)
     amount = np.zeros(n_images)
     reused: list[tuple[npt.NDArray[np.intp], _Fit]] = []
     rank = np.zeros(len(image), dtype=np.intp)
@@ -2146,8 +2136,7 @@ def _image_sharpening(
     # (sample, amounts): each sampled tag's squares; the plain fit's is the one the image
     # keeps where all its tags are sampled and it is not sharpened.
     table = np.full((len(sample), len(grid)), np.nan)
-    plain = _sides(*_tags_of(grays, image, quads, across, cell_px, printed, sample), use_camera)
-    plain_fit = plain.fit(_jpeg_of(jpeg, sample))
+    plain_fit = _sides(tags.taken(sample), use_camera).fit(_jpeg_of(jpeg, sample))
     assert plain_fit.cost is not None
     took = plain_fit.ok.reshape(-1, 4).all(axis=1)
     table[:, 0] = np.where(took, plain_fit.cost.reshape(-1, 4).sum(axis=1), np.nan)
@@ -2156,9 +2145,9 @@ def _image_sharpening(
         """The squares of the ``picked`` sampled tags with each of the halos ``grid[levels]``
         (each tag once per amount, next to each other: the images stay in order)."""
         rows = np.repeat(sample[picked], len(levels))
-        inputs = _tags_of(grays, image, quads, across, cell_px, printed, rows)
         amounts = np.repeat(np.tile(grid[levels], picked.sum()), 4)
-        probe = _sides(*inputs, use_camera).fit(_jpeg_of(jpeg, rows), amounts, cost_only=True)
+        sides = _sides(tags.taken(rows), use_camera)
+        probe = sides.fit(_jpeg_of(jpeg, rows), amounts, cost_only=True)
         assert probe.cost is not None
         took = probe.ok.reshape(-1, len(levels), 4).all(axis=2)
         squares = probe.cost.reshape(-1, len(levels), 4).sum(axis=2)
