@@ -582,6 +582,9 @@ class _Fit(NamedTuple):
     #: (E,) each edge's cost at its end: the sum of its squared residuals and its censored
     #: pixels' likelihood's (:func:`_censored`).
     cost: FloatArray | None = None
+    #: (E, 2): what the residuals at the end say of a camera's halos (:func:`_halo_score`);
+    #: None unless asked for.
+    halo_score: FloatArray | None = None
 
     def taken(self, tags: npt.NDArray[np.bool_]) -> _Fit:
         """The fit of the ``tags`` (T,) alone."""
@@ -1463,6 +1466,7 @@ def _fit_edges(
     jpeg: _Jpeg | None = None,
     sharpening: FloatArray | None = None,
     cost_only: bool = False,
+    halo_score: bool = False,
 ) -> _Fit:
     """Batched fit of ``A(tau) + B(tau) Phi((n.x - rho) / s)`` to the pixels of E edges, with
     the neighbouring cells' steps where ``steps`` (per pixel ``bits, depth, outer, reach``,
@@ -1482,7 +1486,8 @@ def _fit_edges(
     and on tags ``jpeg.plain`` the rounding's expected shift taken off the lines
     (:func:`_jpeg_lines`). With ``sharpening`` (E,), each edge's image's unsharp mask amount
     (:class:`_Sharpening`), the steps have its halos. With ``cost_only`` only the fit's
-    ``cost`` is wanted: JPEG's share of the lines is not worked out.
+    ``cost`` is wanted: JPEG's share of the lines is not worked out. With ``halo_score``
+    the fit's ``halo_score`` is worked out (:func:`_halo_score`).
     """
     n_edges = len(rho)
     layout = _Layout.of(band.edge, n_edges)
@@ -1592,6 +1597,12 @@ def _fit_edges(
     line_cov *= np.where(modelled & (band.at is not None), 0.0, factor)[:, None, None]
     ok &= np.isfinite(line_cov).all(axis=(1, 2))
     alpha, rho_out = params[:, _ALPHA], params[:, _RHO] + (n * origin).sum(-1)
+    score = None
+    if halo_score:
+        held = np.ones_like(params, dtype=bool)
+        if pooled is not None:
+            held[np.ix_(pooled, _LEVELS)] = False
+        score = _halo_score(params, layout, px, held, scale)
     line_jpeg = None
     if jpeg is not None and band.at is not None and not cost_only:
         free = np.ones_like(params, dtype=bool)
@@ -1614,7 +1625,64 @@ def _fit_edges(
         line_shared,
         line_jpeg,
         cost,
+        score,
     )
+
+
+def _halo_score(
+    params: FloatArray,
+    layout: _Layout,
+    px: _Pixels,
+    free: npt.NDArray[np.bool_],
+    scale: FloatArray,
+) -> FloatArray:
+    """Per edge (E, 2), at the fit's end: ``H'r`` and ``H'H`` for the part of the halos'
+    derivative ``H`` that the fit's ``free`` parameters do not hold, so that their ratio
+    is the unsharp mask amount the residuals ``r`` point to, to first order from none.
+
+    ``H`` is each step's ``Phi(w) - Phi(r w)`` (:class:`_Sharpening` at an amount of 0),
+    the border's, the data cells' and the quiet zone's, at its height. A side whose quiet
+    zone's edge lies at the band's limit can fit that step's level to any size, so it counts
+    at no more than the border's."""
+    state = _evaluate(params, layout.owner, layout.first_block, px)
+    J = np.zeros((len(layout.owner), _N, _BLOCK), np.float32)
+    J[:, _A0] = px.mask
+    J[:, _A1] = px.tau
+    _jacobian(params, layout.owner, px, state, J)
+    pb = params[layout.owner].astype(np.float32)
+    s = np.maximum(pb[:, _S : _S + 1], _F(1e-3))
+    if px.widen is not None:
+        s = s * px.widen
+    reach = (HALO_SIGMA_PX * scale[layout.owner]).astype(np.float32)[:, None]
+    r = s / np.sqrt(s * s + reach * reach)
+    step = pb[:, _B0 : _B0 + 1] + pb[:, _B1 : _B1 + 1] * px.tau
+    H = step * (state.cdf - _gauss_cdf(r * state.z))
+    if px.near is not None and state.near is not None:
+        at = state.near
+        H += step * px.near.bits * (at.cdf_u - _gauss_cdf(r * at.u))
+        bound = np.abs(pb[:, _B0 : _B0 + 1])
+        outer = np.clip(pb[:, _C : _C + 1], -bound, bound)
+        H += outer * px.near.outer * (at.cdf_v - _gauss_cdf(r * at.v))
+    H *= px.mask
+    if state.live is not None:
+        H *= state.live
+
+    def per_edge(x: FloatArray) -> FloatArray:
+        out: FloatArray = np.add.reduceat(x.astype(np.float64), layout.first_block, axis=0)
+        return out
+
+    JtJ = per_edge(np.matmul(J, J.transpose(0, 2, 1)).reshape(-1, _N * _N)).reshape(-1, _N, _N)
+    JtJ[:, _C, _C] += JtJ[:, _C, _C] == 0.0
+    JtH = per_edge(np.matmul(J, H[:, :, None])[:, :, 0])
+    Jtr = per_edge(np.matmul(J, state.residual[:, :, None])[:, :, 0])
+    HtH = per_edge(np.einsum("ij,ij->i", H, H)[:, None])[:, 0]
+    Htr = per_edge(np.einsum("ij,ij->i", H, state.residual)[:, None])[:, 0]
+    both = free[:, :, None] & free[:, None, :]
+    with np.errstate(all="ignore"):
+        inverse = np.where(both, _inverse(np.where(both, JtJ, np.eye(_N))), 0.0)
+        held = (inverse @ JtH[:, :, None])[:, :, 0]
+        out = np.stack([Htr - (Jtr * held).sum(1), HtH - (JtH * held).sum(1)], -1)
+    return np.where(np.isfinite(out), out, 0.0)
 
 
 def _measured_squares(
@@ -2018,7 +2086,11 @@ class _Sides(NamedTuple):
     stretch: FloatArray | None
 
     def fit(
-        self, jpeg: _Jpeg | None, sharpening: FloatArray | None = None, cost_only: bool = False
+        self,
+        jpeg: _Jpeg | None,
+        sharpening: FloatArray | None = None,
+        cost_only: bool = False,
+        halo_score: bool = False,
     ) -> _Fit:
         return _fit_edges(
             self.band,
@@ -2031,6 +2103,7 @@ class _Sides(NamedTuple):
             jpeg,
             sharpening,
             cost_only,
+            halo_score,
         )
 
 
@@ -2090,6 +2163,12 @@ MAX_SHARPENING = 4.0
 #: first) the sample holds.
 _SHARPENING_AMOUNTS = (1.0, 2.0)
 _SHARPENING_SAMPLE = 2
+#: The amount a sample's plain residuals must point to, to first order, for its image to
+#: be tried with halos (:func:`_halo_score`). On renders (20 scenes a preset, seeds 0 and
+#: 1) the sharpened `photo` images point to 0.046-0.36; raw images mostly under 0.02
+#: (`standard` -0.04 to 0.005), and JPEG's ringing to 0.03-0.3, which the halos' fit then
+#: refuses (``SHARPENING_GAIN``).
+_HALO_POINTED = 0.02
 #: The share of its plain fit's residual squares that the halos of an amount of 1 must take
 #: off an image's sample for the image to be taken as sharpened.
 SHARPENING_GAIN = 0.1
@@ -2136,7 +2215,7 @@ def _image_sharpening(
     # (sample, amounts): each sampled tag's squares; the plain fit's is the one the image
     # keeps where all its tags are sampled and it is not sharpened.
     table = np.full((len(sample), len(grid)), np.nan)
-    plain_fit = _sides(tags.taken(sample), use_camera).fit(_jpeg_of(jpeg, sample))
+    plain_fit = _sides(tags.taken(sample), use_camera).fit(_jpeg_of(jpeg, sample), halo_score=True)
     assert plain_fit.cost is not None
     took = plain_fit.ok.reshape(-1, 4).all(axis=1)
     table[:, 0] = np.where(took, plain_fit.cost.reshape(-1, 4).sum(axis=1), np.nan)
@@ -2153,9 +2232,21 @@ def _image_sharpening(
         squares = probe.cost.reshape(-1, len(levels), 4).sum(axis=2)
         table[np.ix_(picked, levels)] = np.where(took, squares, np.nan)
 
-    # The first amount on every image's sample; the others on the images it finds sharpened.
-    tried(np.ones(len(sample), dtype=bool), np.array([1]))
     sample_image = image[sample]
+    # The first amount on the samples whose residuals point to halos at all; the others on
+    # the images it finds sharpened.
+    assert plain_fit.halo_score is not None
+    score = (
+        np.where(np.repeat(took, 4)[:, None], plain_fit.halo_score, 0.0)
+        .reshape(-1, 4, 2)
+        .sum(axis=1)
+    )
+    towards, along = (np.bincount(sample_image, score[:, k], n_images) for k in range(2))
+    with np.errstate(all="ignore"):
+        pointed = towards / along
+    halos = np.isin(sample_image, np.flatnonzero(pointed >= _HALO_POINTED))
+    if halos.any():
+        tried(halos, np.array([1]))
     sharp = []
     for i in np.unique(sample_image):
         mine = (sample_image == i) & np.isfinite(table[:, :2]).all(axis=1)

@@ -10,6 +10,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -1393,3 +1394,32 @@ def test_a_sharpening_amount_is_checked() -> None:
             Detector(sharpening=bad)  # type: ignore[arg-type]
     assert Detector(sharpening="auto").sharpening is None
     assert Detector(sharpening="1.5").sharpening == 1.5
+
+
+def test_a_raw_images_sample_is_not_tried_with_halos(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Before the halos are tried on an image's sample, its plain residuals must point to
+    some (``posekit.refine._halo_score``, to first order; ``_HALO_POINTED``): on raw renders
+    they point to -0.04-0.005 (`standard`), so no fit with halos runs, and on the sharpened
+    `photo` ones to 0.046-0.36, so every image is tried. The search then costs 1.15x the
+    plain fit's time on `standard` instead of 1.38x (bench/accuracy.py, `posekit sharp0`)."""
+    from data_synth.evaluate import detector_for
+    from data_synth.presets import make_scenes
+    from data_synth.render import render_scene
+    from posekit import refine
+
+    tried: list[int] = []
+    fit_edges = refine._fit_edges
+
+    def spied(*args: Any, **kwargs: Any) -> Any:
+        sharpening = args[8] if len(args) > 8 else kwargs.get("sharpening")
+        tried.append(int(sharpening is not None))
+        return fit_edges(*args, **kwargs)
+
+    monkeypatch.setattr(refine, "_fit_edges", spied)
+    for preset, expected in (("standard", 0), ("photo", 1)):
+        for spec in make_scenes(preset, 4, seed=5):
+            image, truths = render_scene(spec)
+            tried.clear()
+            detector_for(truths, spec.camera_model()).detect(image)
+            if len(tried) > 1 or expected == 0:
+                assert max(tried[1:], default=0) == expected, (preset, tried)
