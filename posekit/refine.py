@@ -1158,6 +1158,30 @@ _ROUNDING_TERMS = 24
 _NEGLIGIBLE_TERM = 1e-12
 
 
+def _linear_response(
+    params: FloatArray, layout: _Layout, px: _Pixels, free: npt.NDArray[np.bool_]
+) -> tuple[_State, Float32Array, FloatArray]:
+    """The fit at its end, for what a change of its pixels does to it: the model's state,
+    its Jacobian (n_blocks, 8, _BLOCK), and per edge the inverse (E, 8, 8) of its normal
+    matrix over the parameters that were ``free`` (E, 8; 0 in the others' rows and
+    columns), so that a pixel error ``e`` moves an edge's parameters by ``inverse J' e``."""
+    state = _evaluate(params, layout.owner, layout.first_block, px)
+    J = np.zeros((len(layout.owner), _N, _BLOCK), np.float32)
+    J[:, _A0] = px.mask
+    J[:, _A1] = px.tau
+    _jacobian(params, layout.owner, px, state, J)
+    JtJ = np.add.reduceat(
+        np.matmul(J, J.transpose(0, 2, 1)).reshape(-1, _N * _N).astype(np.float64),
+        layout.first_block,
+        axis=0,
+    ).reshape(-1, _N, _N)
+    JtJ[:, _C, _C] += JtJ[:, _C, _C] == 0.0
+    both = free[:, :, None] & free[:, None, :]
+    with np.errstate(all="ignore"):
+        inverse = np.where(both, _inverse(np.where(both, JtJ, np.eye(_N))), 0.0)
+    return state, J, inverse
+
+
 def _jpeg_lines(
     params: FloatArray,
     layout: _Layout,
@@ -1174,10 +1198,11 @@ def _jpeg_lines(
     besides.
 
     A pixel error ``e`` moves an edge's parameters by ``(J'J)^-1 J' e`` (the fit's linear
-    response at its end, over the parameters that were ``free``; the line's (angle, rho
-    about the band's mean point ``origin``) taken to (angle, rho)). So a line moves by
-    ``sum_p g_p e_p`` and, a block at a time, by ``sum_uv G_uv eps_uv``: ``G`` the DCT of the
-    weights ``g`` over the block, ``eps`` the rounding error of its coefficients.
+    response at its end, :func:`_linear_response`, over the parameters that were ``free``;
+    the line's (angle, rho about the band's mean point ``origin``) taken to (angle, rho)).
+    So a line moves by ``sum_p g_p e_p`` and, a block at a time, by ``sum_uv G_uv
+    eps_uv``: ``G`` the DCT of the weights ``g`` over the block, ``eps`` the rounding error
+    of its coefficients.
 
     - For a tag ``jpeg.plain``, the fitted tag (black inside its four lines, white out,
       blurred by each side's width, at a side's levels; :func:`_quad_blocks`) is transformed
@@ -1199,20 +1224,7 @@ def _jpeg_lines(
     n_tags = len(params) // 4
     edge, at = band.edge, band.at
     assert at is not None
-    state = _evaluate(params, layout.owner, layout.first_block, px)
-    J = np.zeros((len(layout.owner), _N, _BLOCK), np.float32)
-    J[:, _A0] = px.mask
-    J[:, _A1] = px.tau
-    _jacobian(params, layout.owner, px, state, J)
-    JtJ = np.add.reduceat(
-        np.matmul(J, J.transpose(0, 2, 1)).reshape(-1, _N * _N).astype(np.float64),
-        layout.first_block,
-        axis=0,
-    ).reshape(-1, _N, _N)
-    JtJ[:, _C, _C] += JtJ[:, _C, _C] == 0.0
-    both = free[:, :, None] & free[:, None, :]
-    with np.errstate(all="ignore"):
-        inverse = np.where(both, _inverse(np.where(both, JtJ, np.eye(_N))), 0.0)
+    _, J, inverse = _linear_response(params, layout, px, free)
     normal = np.stack([np.cos(params[:, _ALPHA]), np.sin(params[:, _ALPHA])], -1)
     response = _about_origin(normal, origin) @ inverse[:, :2]  # (E, 2, 8)
     weights = np.matmul(response[layout.owner].astype(np.float32), J)  # (blocks, 2, _BLOCK)
@@ -1644,11 +1656,7 @@ def _halo_score(
     the border's, the data cells' and the quiet zone's, at its height. A side whose quiet
     zone's edge lies at the band's limit can fit that step's level to any size, so it counts
     at no more than the border's."""
-    state = _evaluate(params, layout.owner, layout.first_block, px)
-    J = np.zeros((len(layout.owner), _N, _BLOCK), np.float32)
-    J[:, _A0] = px.mask
-    J[:, _A1] = px.tau
-    _jacobian(params, layout.owner, px, state, J)
+    state, J, inverse = _linear_response(params, layout, px, free)
     pb = params[layout.owner].astype(np.float32)
     s = np.maximum(pb[:, _S : _S + 1], _F(1e-3))
     if px.widen is not None:
@@ -1671,15 +1679,11 @@ def _halo_score(
         out: FloatArray = np.add.reduceat(x.astype(np.float64), layout.first_block, axis=0)
         return out
 
-    JtJ = per_edge(np.matmul(J, J.transpose(0, 2, 1)).reshape(-1, _N * _N)).reshape(-1, _N, _N)
-    JtJ[:, _C, _C] += JtJ[:, _C, _C] == 0.0
     JtH = per_edge(np.matmul(J, H[:, :, None])[:, :, 0])
     Jtr = per_edge(np.matmul(J, state.residual[:, :, None])[:, :, 0])
     HtH = per_edge(np.einsum("ij,ij->i", H, H)[:, None])[:, 0]
     Htr = per_edge(np.einsum("ij,ij->i", H, state.residual)[:, None])[:, 0]
-    both = free[:, :, None] & free[:, None, :]
     with np.errstate(all="ignore"):
-        inverse = np.where(both, _inverse(np.where(both, JtJ, np.eye(_N))), 0.0)
         held = (inverse @ JtH[:, :, None])[:, :, 0]
         out = np.stack([Htr - (Jtr * held).sum(1), HtH - (JtH * held).sum(1)], -1)
     return np.where(np.isfinite(out), out, 0.0)
