@@ -605,8 +605,8 @@ class _Fit(NamedTuple):
             if any(piece is None for piece in pieces):
                 return None
             per_tag = name == "line_jpeg"
-            out = np.empty((n_tags * (1 if per_tag else 4), *pieces[0].shape[1:]))
-            out = out.astype(pieces[0].dtype)
+            shape = (n_tags * (1 if per_tag else 4), *pieces[0].shape[1:])
+            out = np.empty(shape, dtype=pieces[0].dtype)
             for (tags, _), piece in zip(parts, pieces, strict=True):
                 rows = tags if per_tag else (4 * tags[:, None] + np.arange(4)).reshape(-1)
                 out[rows] = piece
@@ -646,6 +646,15 @@ _MAX_RMS_SHARE = 0.2
 _COMPACT_SHARE = 0.25
 
 
+def _pixel_width(pb: Float32Array, px: _Pixels) -> Float32Array:
+    """The edge width ``s`` at each padded pixel for the blocks' parameters ``pb``: the
+    side's, kept off 0, times the lens's stretch there (``px.widen``)."""
+    s: Float32Array = np.maximum(pb[:, _S : _S + 1], _F(1e-3))
+    if px.widen is not None:
+        s = s * px.widen
+    return s
+
+
 def _evaluate(
     params: FloatArray,
     owner: npt.NDArray[np.intp],
@@ -663,9 +672,7 @@ def _evaluate(
     (:func:`_censored`), so a saturated white side does not flatten the step and move the
     line."""
     pb = params[owner].astype(np.float32)
-    s = np.maximum(pb[:, _S : _S + 1], _F(1e-3))
-    if px.widen is not None:
-        s = s * px.widen
+    s = _pixel_width(pb, px)
     z = px.x * np.cos(pb[:, _ALPHA : _ALPHA + 1]) + px.y * np.sin(pb[:, _ALPHA : _ALPHA + 1])
     z -= pb[:, _RHO : _RHO + 1]
     z /= s
@@ -829,9 +836,7 @@ def _sharpened_jacobian(
     with the width ``s`` by ``-(w / s) ((1 + a) phi(w) - a r^3 phi(r w))``."""
     assert px.sharpening is not None
     a = px.sharpening.amount
-    s = np.maximum(pb[:, _S : _S + 1], _F(1e-3))
-    if px.widen is not None:
-        s = s * px.widen
+    s = _pixel_width(pb, px)
     r = s / np.sqrt(s * s + px.sharpening.reach2)
 
     def parts(w: Float32Array, cdf: Float32Array) -> tuple[Float32Array, ...]:
@@ -1658,11 +1663,9 @@ def _halo_score(
     at no more than the border's."""
     state, J, inverse = _linear_response(params, layout, px, free)
     pb = params[layout.owner].astype(np.float32)
-    s = np.maximum(pb[:, _S : _S + 1], _F(1e-3))
-    if px.widen is not None:
-        s = s * px.widen
+    s = _pixel_width(pb, px)
     reach = (HALO_SIGMA_PX * scale[layout.owner]).astype(np.float32)[:, None]
-    r = s / np.sqrt(s * s + reach * reach)
+    r = (s / np.sqrt(s * s + reach * reach)).astype(np.float32, copy=False)
     step = pb[:, _B0 : _B0 + 1] + pb[:, _B1 : _B1 + 1] * px.tau
     H = step * (state.cdf - _gauss_cdf(r * state.z))
     if px.near is not None and state.near is not None:
@@ -2197,21 +2200,19 @@ def _image_sharpening(
     (their cells' steps' halos reach their band), and its covariance does not hold that.
     The amount is the camera's, so it is found once for each image, on a sample of its tags
     (its first ``_SHARPENING_SAMPLE``): their sides are fitted (:func:`_fit_edges`) without
-    halos and with those of the first of ``_SHARPENING_AMOUNTS``, all images' in one batch.
-    An image whose halos of that amount take ``SHARPENING_GAIN`` or more of the plain fit's
-    residual squares off is sharpened; its sample is fitted with the other amounts too,
-    and its amount is the vertex of the parabola through the least squares and its
-    neighbours. The squares are compared at the same parameters (the amount is not fitted,
-    so it takes no freedom) and over the same sides: a sampled tag counts where every
-    amount's fit took it."""
+    halos; where their residuals point to halos at all (:func:`_halo_score`, an amount of
+    ``_HALO_POINTED`` or more, to first order), with those of the first of
+    ``_SHARPENING_AMOUNTS``, all images' in one batch. An image whose halos of that amount
+    take ``SHARPENING_GAIN`` or more of the plain fit's residual squares off is sharpened;
+    its sample is fitted with the other amounts too, and its amount is the vertex of the
+    parabola through the least squares and its neighbours. The squares are compared at the
+    same parameters (the amount is not fitted, so it takes no freedom) and over the same
+    sides: a sampled tag counts where every amount's fit took it."""
     image = tags.image
     n_images = len(tags.grays)
     amount = np.zeros(n_images)
     reused: list[tuple[npt.NDArray[np.intp], _Fit]] = []
-    rank = np.zeros(len(image), dtype=np.intp)
-    for i in np.unique(image):
-        mine = np.flatnonzero(image == i)
-        rank[mine] = np.arange(len(mine))
+    rank = np.arange(len(image)) - np.searchsorted(image, image)  # within its image (sorted)
     sample = np.flatnonzero(rank < _SHARPENING_SAMPLE)
     if not len(sample):
         return amount, reused
@@ -2248,15 +2249,15 @@ def _image_sharpening(
     towards, along = (np.bincount(sample_image, score[:, k], n_images) for k in range(2))
     with np.errstate(all="ignore"):
         pointed = towards / along
-    halos = np.isin(sample_image, np.flatnonzero(pointed >= _HALO_POINTED))
-    if halos.any():
-        tried(halos, np.array([1]))
+    pointing = np.isin(sample_image, np.flatnonzero(pointed >= _HALO_POINTED))
+    if pointing.any():
+        tried(pointing, np.array([1]))
     sharp = []
     for i in np.unique(sample_image):
         mine = (sample_image == i) & np.isfinite(table[:, :2]).all(axis=1)
-        squares, halos = table[mine, :2].sum(axis=0)
+        plain, with_halos = table[mine, :2].sum(axis=0)
         # (A noise-free render's plain fit can leave no squares at all.)
-        if squares > 0 and 1.0 - halos / squares >= SHARPENING_GAIN:
+        if plain > 0 and 1.0 - with_halos / plain >= SHARPENING_GAIN:
             sharp.append(i)
     counts = np.bincount(image, minlength=n_images)
     whole = (counts[sample_image] <= _SHARPENING_SAMPLE) & ~np.isin(sample_image, sharp)
